@@ -71,11 +71,13 @@ def percentiles(values_s: list[float]) -> dict[str, float]:
 def run(controller: Controller, cycles: int) -> dict[str, object]:
     q, qd = Q0.copy(), np.zeros(6)
     step_s, solve_s, statuses = [], [], {}
+    policy_s, other_s = [], []
     clearance = np.inf
     for k in range(cycles):
         start = time.perf_counter()
         cmd = controller.step(RobotState(q, qd, k * 0.002))
         step_s.append(time.perf_counter() - start)
+        (policy_s if cmd.diagnostics.policy_queried else other_s).append(step_s[-1])
         if cmd.diagnostics.solve_time_s > 0:
             solve_s.append(cmd.diagnostics.solve_time_s)
         statuses[cmd.status] = statuses.get(cmd.status, 0) + 1
@@ -83,6 +85,8 @@ def run(controller: Controller, cycles: int) -> dict[str, object]:
         q, qd = cmd.q, cmd.qd
     return {
         "step": percentiles(step_s),
+        "step_with_policy_query": percentiles(policy_s),
+        "step_without_policy_query": percentiles(other_s),
         "qp_solve": percentiles(solve_s),
         "statuses": statuses,
         "min_clearance_m": float(clearance),
@@ -92,16 +96,17 @@ def run(controller: Controller, cycles: int) -> dict[str, object]:
 def compare_solvers(problems: list) -> dict[str, dict[str, float]]:
     reference = [solve_qp(p, "daqp").x for p in problems]
     table = {}
-    for solver in SOLVERS:
+    # The default daqp is called directly; "daqp via qpsolvers" is the same solver through qpsolvers' API.
+    for name, solver, direct in [(s, s, True) for s in SOLVERS] + [("daqp via qpsolvers", "daqp", False)]:
         times, failures, deviation = [], 0, 0.0
         for p, ref in zip(problems, reference, strict=True):
-            sol = solve_qp(p, solver)
+            sol = solve_qp(p, solver, direct=direct)
             times.append(sol.solve_time_s)
             if sol.status != "optimal" or sol.x is None:
                 failures += 1
             elif ref is not None:
                 deviation = max(deviation, float(np.max(np.abs(sol.x - ref))))
-        table[solver] = {**percentiles(times), "failures": failures, "max_abs_diff_to_daqp": deviation}
+        table[name] = {**percentiles(times), "failures": failures, "max_abs_diff_to_daqp": deviation}
     return table
 
 

@@ -40,6 +40,7 @@ from ippo_ctrl.rl.policy import Policy
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import JointLimits, RobotModel
 from ippo_ctrl.safety import MotionState, SafetyConfig, SafetyFilter
+from ippo_ctrl.safety._kernels import within_limits
 from ippo_ctrl.shapes import Sphere
 from ippo_ctrl.smoothing import Smoother
 
@@ -230,7 +231,12 @@ class Controller:
         self.safety_filter = SafetyFilter(robot, self.collision, self.limits, config.safety)
         self.smoother = Smoother(self.limits, self.dt_s)
         self._tcp_id = robot.model.getFrameId(robot.tcp_frame)
+        # The final guard's limits with their rounding slack, precomputed for the hot path.
+        tol = 1 + GUARD_RTOL
+        self._guard_v, self._guard_a = self.limits.velocity * tol, self.limits.acceleration * tol
+        self._guard_j = self.limits.jerk * self.dt_s * tol + 1e-12
         self._target: np.ndarray | None = None
+        self._scene_issue = self._scene_problem()
         self.reset()
 
     @classmethod
@@ -250,6 +256,7 @@ class Controller:
     def set_target(self, xyz: object) -> None:
         """Set the TCP target [m], shape (3,), in the base frame. Raises :class:`InvalidInputError` if malformed."""
         self._target = _validate.vector(xyz, 3, "target").copy()
+        self._scene_issue = self._scene_problem()
 
     def set_obstacles(self, obstacles: Sequence[Sphere]) -> None:
         """Replace the obstacle spheres (centres [m], radii [m], velocities [m/s]); any time."""
@@ -258,6 +265,7 @@ class Controller:
             if not isinstance(obs, Sphere):
                 raise InvalidInputError(f"obstacles[{i}] must be a Sphere. Got: {type(obs).__name__}")
         self.collision.set_obstacles(obstacles)
+        self._scene_issue = self._scene_problem()
 
     # -- run state --------------------------------------------------------------------------------------------
 
@@ -306,7 +314,7 @@ class Controller:
                     f"(expected <= {self.config.tracking_tolerance_rad} rad)"
                 )
         if not problem and not self._stop_reason:
-            problem = self._scene_problem()
+            problem = self._scene_issue
         if problem and not self._stop_reason:
             self._stop_reason = problem
         if self._stop_reason:
@@ -428,27 +436,31 @@ class Controller:
 
     def _guard(self, out: MotionState, prev: MotionState, check_clearance: bool) -> tuple[str, float]:
         """Check ``out`` against every limit (and clearance); returns (failure or '', min clearance [m])."""
-        lim, dt = self.limits, self.dt_s
+        lim = self.limits
         q, qd, qdd = out
-        if not (
-            math.isfinite(sum(q.tolist())) and math.isfinite(sum(qd.tolist())) and math.isfinite(sum(qdd.tolist()))
-        ):
-            return "non-finite command", math.nan
-        tol = GUARD_RTOL
-        if np.any(q < lim.lower) or np.any(q > lim.upper):
-            return f"position outside the joint range: {q.tolist()}", math.nan
-        if np.any(np.abs(qd) > lim.velocity * (1 + tol)):
-            return f"velocity over the limit: {qd.tolist()}", math.nan
-        if np.any(np.abs(qdd) > lim.acceleration * (1 + tol)):
-            return f"acceleration over the limit: {qdd.tolist()}", math.nan
-        if np.any(np.abs(qdd - prev.qdd) > lim.jerk * dt * (1 + tol) + 1e-12):
-            return f"jerk over the limit: {((qdd - prev.qdd) / dt).tolist()}", math.nan
+        # One compiled pass for the common case (NaN fails every comparison); the reason only on a failure.
+        if not within_limits(q, qd, qdd, prev.qdd, lim.lower, lim.upper, self._guard_v, self._guard_a, self._guard_j):
+            return self._limit_failure(out, prev), math.nan
         clearance = self.collision.min_distance(q)
         if check_clearance:
             problem = self._clearance_problem(q, clearance)
             if problem:
                 return problem, clearance
         return "", clearance
+
+    def _limit_failure(self, out: MotionState, prev: MotionState) -> str:
+        """Which limit ``out`` breaks (:meth:`_guard` found one)."""
+        lim = self.limits
+        q, qd, qdd = out
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.all(np.isfinite(qdd))):
+            return "non-finite command"
+        if np.any(q < lim.lower) or np.any(q > lim.upper):
+            return f"position outside the joint range: {q.tolist()}"
+        if np.any(np.abs(qd) > self._guard_v):
+            return f"velocity over the limit: {qd.tolist()}"
+        if np.any(np.abs(qdd) > self._guard_a):
+            return f"acceleration over the limit: {qdd.tolist()}"
+        return f"jerk over the limit: {((qdd - prev.qdd) / self.dt_s).tolist()}"
 
     def _clearance_problem(self, q: np.ndarray, nearest: float) -> str:
         s = self.config.safety

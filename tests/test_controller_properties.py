@@ -3,10 +3,15 @@
 
 The clearance oracle is independent of the filter: obstacle and table distances from the point-segment
 formula on the capsules placed by forward kinematics, self-collision from a fresh ``CollisionModel``.
+
+Each example runs 500 control cycles. CI runs 20 examples (1e4 cycles); the acceptance run of 1e5 cycles is
+
+    IPPO_CTRL_PROPERTY_EXAMPLES=200 pytest tests/test_controller_properties.py
 """
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -129,7 +134,12 @@ def policy(tmp_path_factory: pytest.TempPathFactory) -> SeekingPolicy:
     return SeekingPolicy.make(Path(tmp_path_factory.mktemp("policy")), observation_size=19)
 
 
-@settings(max_examples=20, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
+EXAMPLES = int(os.environ.get("IPPO_CTRL_PROPERTY_EXAMPLES", "20"))
+
+
+@settings(
+    max_examples=EXAMPLES, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
 @given(
     seed=st.integers(0, 2**31 - 1),
     kind=st.sampled_from(["random", "extreme", "nan", "seek", "seek"]),

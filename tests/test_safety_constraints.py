@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ippo_ctrl.robot.collision import CollisionModel, NearPair, PairInfo
+from ippo_ctrl.robot.collision import CollisionModel, NearPair, NearSet, PairInfo
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.safety import (
     Constraint,
@@ -87,7 +87,7 @@ def test_position_limit_keeps_the_next_cycle_inside() -> None:
 
 def test_velocity_limit_rows() -> None:
     c = velocity_limit(state(qd=np.full(6, 1.0)), LIM.velocity, LIM.acceleration, LIM.jerk, DT)
-    assert c.G.shape == (24, 6)
+    assert c.G.shape == (12, 6)  # one upper and one lower bound per joint: the tighter of |x| <= v_max and ramp-down
     assert c.violation(LIM.velocity) > 0  # accelerating to v_max from 1 rad/s leaves no room to ramp down
     assert c.violation(np.full(6, 1.0)) <= 0
     at_max = velocity_limit(state(qd=LIM.velocity), LIM.velocity, LIM.acceleration, LIM.jerk, DT)
@@ -144,10 +144,14 @@ def test_distance_gradients_match_finite_differences(seed: int) -> None:
     assert checked > 0
 
 
-def _near(cm: CollisionModel, q: np.ndarray, kind: str) -> list[NearPair]:
+def _near(cm: CollisionModel, q: np.ndarray, kind: str) -> tuple[list[NearPair], NearSet]:
+    """The pairs of ``kind`` near ``q`` as a list and as the filter's arrays (same order), Jacobians at ``q``."""
     _, near = cm.near_pairs(q, 0.25)
-    compute_jacobians(cm.robot, q)
-    return [p for p in near if p.info.kind == kind]
+    _, arrays = cm.near_set(q, 0.25, jacobians=True)
+    pairs = [p for p in near if p.info.kind == kind]
+    subset = arrays.of(kind)
+    assert subset.index.tolist() == [p.index for p in pairs]
+    return pairs, subset
 
 
 def test_obstacle_clearance_rows_and_moving_obstacles() -> None:
@@ -156,9 +160,9 @@ def test_obstacle_clearance_rows_and_moving_obstacles() -> None:
     tcp = robot.tcp_position(q)
     still = Sphere(tcp + np.array([0.0, 0.0, 0.12]), 0.025)
     cm = CollisionModel(robot, [still], table=None, self_collision=False)
-    pairs = _near(cm, q, "obstacle")
+    pairs, near = _near(cm, q, "obstacle")
     assert pairs
-    c = obstacle_clearance(robot, pairs, cm.obstacles, FRAME_IDS, np.zeros(6), 0.02, PARAMS)
+    c = obstacle_clearance(robot, near, cm.obstacles, np.zeros(6), 0.02, PARAMS)
     assert c.G.shape == (len(pairs), 6)
     for row, pair in zip(range(len(pairs)), pairs, strict=True):
         np.testing.assert_allclose(c.G[row], -_fd_gradient(cm, q, pair.index), atol=1e-6)
@@ -167,7 +171,7 @@ def test_obstacle_clearance_rows_and_moving_obstacles() -> None:
     # The same obstacle moving toward the arm at 0.5 m/s lowers each bound by 0.5 n^T v_dir.
     n = np.asarray(pairs[0].normal)
     moving = Sphere(still.center, 0.025, -0.5 * n)
-    c2 = obstacle_clearance(robot, pairs, [moving], FRAME_IDS, np.zeros(6), 0.02, PARAMS)
+    c2 = obstacle_clearance(robot, near, [moving], np.zeros(6), 0.02, PARAMS)
     assert c2.h[0] == pytest.approx(c.h[0] - 0.5)
 
 
@@ -175,9 +179,10 @@ def test_lead_row_brakes_an_accelerating_approach() -> None:
     robot = RobotModel.from_name("ur5e")
     q = np.array(START_Q)
     cm = CollisionModel(robot, [Sphere(robot.tcp_position(q) + np.array([0.0, 0.0, 0.12]), 0.025)], table=None)
-    pairs = _near(cm, q, "obstacle")[:1]
+    _, near = _near(cm, q, "obstacle")
+    first = NearSet(*(field[:1] for field in near[:-1]), {"obstacle": (0, 1)})
     lead = DamperParams(DT, LIM.acceleration, 0.5, 0.08, 0.05, 0.08)
-    c = damper_rows(robot, pairs, FRAME_IDS, np.zeros(6), 0.02, lead)
+    c = damper_rows(robot, first, np.zeros(6), 0.02, lead)
     assert c.G.shape == (2, 6)
     np.testing.assert_allclose(c.G[1], (1 + 0.08 / DT) * c.G[0])
     assert c.h[1] == pytest.approx(c.h[0])  # from rest the lead row only limits how fast the approach grows
@@ -187,9 +192,9 @@ def test_table_clearance_rows() -> None:
     robot = RobotModel.from_name("ur5e")
     q = np.array([-2.3, 0.14, -0.2, -2.19, 0.71, 1.76])  # forearm and wrist low over the table
     cm = CollisionModel(robot, [], self_collision=False)
-    pairs = _near(cm, q, "table")
+    pairs, near = _near(cm, q, "table")
     assert pairs
-    c = table_clearance(robot, pairs, FRAME_IDS, np.zeros(6), 0.01, PARAMS)
+    c = table_clearance(robot, near, np.zeros(6), 0.01, PARAMS)
     for row, pair in enumerate(pairs):
         np.testing.assert_allclose(np.asarray(pair.normal), [0, 0, -1], atol=1e-9)
         np.testing.assert_allclose(c.G[row], -_fd_gradient(cm, q, pair.index), atol=1e-6)
@@ -199,9 +204,9 @@ def test_self_collision_rows_use_both_witness_points() -> None:
     robot = RobotModel.from_name("ur5e")
     q = np.array([0.0, -1.57, 2.6, -1.0, 1.57, 0.0])  # wrist folded back toward the upper arm
     cm = CollisionModel(robot, [], table=None)
-    pairs = _near(cm, q, "self")
+    pairs, near = _near(cm, q, "self")
     assert pairs
-    c = self_collision(robot, pairs, FRAME_IDS, np.zeros(6), 0.01, PARAMS)
+    c = self_collision(robot, near, np.zeros(6), 0.01, PARAMS)
     for row, pair in enumerate(pairs):
         np.testing.assert_allclose(c.G[row], -_fd_gradient(cm, q, pair.index), atol=1e-6)
 
@@ -210,9 +215,16 @@ def test_degenerate_normal_gives_an_infeasible_row() -> None:
     info = PairInfo("obstacle", "wrist_3_link", "wrist_3", "obstacle_0", obstacle=0)
     p = np.array([0.1, 0.2, 0.3])
     pair = NearPair(0, float("nan"), p, p, np.array([np.nan, np.nan, np.nan]), info)
+    up = np.array([0.0, 0.0, 0.1])
+    good = NearPair(1, 0.1, p, p + up, 20 * up, info)  # a normal of length 2: rescaled to unit
     compute_jacobians(ROBOT, np.array(START_Q))
-    c = damper_rows(ROBOT, [pair], FRAME_IDS, np.zeros(6), 0.02, PARAMS)
-    assert c.violation(np.zeros(6)) > 0
+    c = damper_rows(ROBOT, NearSet.from_pairs([pair, good], FRAME_IDS), np.zeros(6), 0.02, PARAMS)
+    assert c.G.shape == (2, 6)
+    np.testing.assert_array_equal(c.G[0], 0.0)  # the degenerate pair: 0 x <= -1, infeasible on purpose
+    assert c.h[0] == -1.0
+    assert np.any(c.G[1] != 0.0)
+    only_bad = damper_rows(ROBOT, NearSet.from_pairs([pair], FRAME_IDS), np.zeros(6), 0.02, PARAMS)
+    assert only_bad.violation(np.zeros(6)) > 0
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -233,3 +245,40 @@ def test_near_pairs_match_all_distances(seed: int) -> None:
             assert p.distance == pytest.approx(full.distance[p.index], abs=1e-12)
             np.testing.assert_allclose(p.normal, full.normal[p.index], atol=1e-12)
             np.testing.assert_allclose(p.point_robot, full.point_robot[p.index], atol=1e-12)
+            np.testing.assert_allclose(p.point_other, full.point_other[p.index], atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_filter_rows_are_the_three_clearance_constraints(seed: int) -> None:
+    """The filter's one-pass distance rows equal obstacle_clearance, table_clearance and self_collision on the
+    pairs of their kind (moving obstacles, the lead row and the relaxed rows included)."""
+    from ippo_ctrl.safety import SafetyConfig, SafetyFilter
+
+    rng = np.random.default_rng(seed)
+    robot = RobotModel.from_name("ur5e")
+    q = np.array([0.0, -1.57, 2.6, -1.0, 1.57, 0.0]) if seed % 2 else np.array([-2.3, 0.14, -0.2, -2.19, 0.71, 1.76])
+    q = q + rng.uniform(-0.05, 0.05, 6)
+    tcp = robot.tcp_position(q)
+    obstacles = [Sphere(tcp + rng.uniform(-0.2, 0.2, 3), 0.03, rng.uniform(-0.5, 0.5, 3)) for _ in range(3)]
+    cm = CollisionModel(robot, obstacles)
+    f = SafetyFilter(robot, cm, robot.limits, SafetyConfig())
+    st_state = state(q, rng.uniform(-0.3, 0.3, 6))
+    _, near = cm.near_set(q, f.config.influence_m, jacobians=True)
+    assert near.size > 0
+    for relaxed in (False, True):
+        params = f._params[relaxed]
+        s = f.config
+        expected = {
+            "obstacle": obstacle_clearance(
+                robot, near.of("obstacle"), cm.obstacles, st_state.qd, s.obstacle_clearance_m, params
+            ),
+            "table": table_clearance(robot, near.of("table"), st_state.qd, s.table_clearance_m, params),
+            "self": self_collision(robot, near.of("self"), st_state.qd, s.self_clearance_m, params),
+        }
+        got = dict(f._distance_rows(near, st_state.qd, relaxed)[2])
+        assert set(got) == {kind for kind, c in expected.items() if not c.inactive}
+        for kind, c in got.items():
+            np.testing.assert_allclose(c.G, expected[kind].G, rtol=1e-10, atol=1e-12)
+            # atol: a pair the joints barely move (|g| ~ 1e-15, e.g. the shoulder capsule over the table) gets a
+            # bound of ~1e-9 m/s that depends on the rounding of g
+            np.testing.assert_allclose(c.h, expected[kind].h, rtol=1e-10, atol=1e-8)

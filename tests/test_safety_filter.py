@@ -82,6 +82,10 @@ def test_solvers_agree(seed: int) -> None:
         xs[solver] = sol.x
     for solver in SOLVERS:
         np.testing.assert_allclose(xs[solver], xs["daqp"], atol=1e-5)
+    # The default's direct call to the daqp binding and qpsolvers' daqp backend solve the same problem.
+    via_qpsolvers = solve_qp(qp, "daqp", direct=False)
+    assert via_qpsolvers.status == "optimal"
+    np.testing.assert_allclose(xs["daqp"], via_qpsolvers.x, atol=1e-12)
 
 
 def test_infeasible_and_non_finite_are_typed_results() -> None:
@@ -142,6 +146,39 @@ def test_filter_reports_an_obstacle_inside_the_clearance() -> None:
     f = _filter([Sphere(robot.tcp_position(q) + np.array([0.0, 0.0, 0.06]), 0.05)])
     res = f.filter(_state(q), np.zeros(6))
     assert "obstacle_0" in res.intrusion and "inside the clearance" in res.intrusion
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_filter_qp_is_build_qp_of_its_constraints(seed: int) -> None:
+    """The filter's stacked QP (bounds and rows assembled directly) is the QP the pure ``build_qp`` makes of the
+    same constraints: same cost, same feasible set (``build_qp`` also folds single-joint rows into the bounds),
+    same solution."""
+    rng = np.random.default_rng(seed)
+    robot = RobotModel.from_name("ur5e")
+    q = np.array(START_Q) + rng.uniform(-0.3, 0.3, 6)
+    tcp = robot.tcp_position(q)
+    obstacles = [Sphere(tcp + rng.uniform(-0.15, 0.15, 3), 0.03, rng.uniform(-0.02, 0.02, 3)) for _ in range(3)]
+    above = Sphere(tcp + np.array([0.0, 0.0, 0.15]), 0.03)
+    obstacles = [o for o in obstacles if np.linalg.norm(o.center - tcp) > 0.12] or [above]
+    f = SafetyFilter(robot, CollisionModel(robot, obstacles), robot.limits, SafetyConfig())
+    state = MotionState(q, rng.uniform(-0.1, 0.1, 6), rng.uniform(-1.0, 1.0, 6))
+    st = f.stack(state)
+    assert st.G.shape[0] > 0  # the scene has distance rows
+    x_ref = state.qd + rng.normal(size=6)
+    fast, pure = f.qp(st, x_ref), build_qp(st.constraints(), x_ref)
+    np.testing.assert_array_equal(fast.P, pure.P)
+    np.testing.assert_array_equal(fast.c, pure.c)
+    a, b = solve_qp(fast), solve_qp(pure)
+    assert a.status == b.status == "optimal"
+    np.testing.assert_allclose(a.x, b.x, atol=1e-9)
+
+    def feasible(qp: QP, x: np.ndarray) -> bool:
+        return bool(np.all(x >= qp.lb) and np.all(x <= qp.ub) and np.all(qp.G @ x <= qp.h))
+
+    probes = [a.x + rng.normal(scale=s, size=6) for s in (1e-4, 1e-3, 1e-2) for _ in range(30)]
+    for x in [x_ref, state.qd, np.zeros(6), *probes]:
+        assert feasible(fast, x) == feasible(pure, x) == st.admits(x)
+        assert st.admits(x) == all(c.violation(x) <= 0.0 for _, c in st.constraints())
 
 
 def test_brake_is_feasible_with_the_limits_hard() -> None:

@@ -8,10 +8,12 @@ Two queries, one geometry model:
   ``computeDistances`` returns the nearest pair directly and Python reads one result per obstacle.
 * :meth:`CollisionModel.all_distances`: every (capsule, obstacle), (capsule, table) and self-collision pair
   with the signed distance, both witness points and the normal (reads every pair: for tests and tools).
-* :meth:`CollisionModel.near_pairs` is the safety filter's query: the same pairs, grouped (one
+* :meth:`CollisionModel.near_set` is the safety filter's query: the same pairs, grouped (one
   ``GeometryData`` per obstacle, one for the table, one for self-collision). Coal computes a group in a few
   microseconds and returns its nearest pair; Python reads the rest of a group only when that nearest pair is
-  inside the influence distance, and reads witness points only for the pairs inside it.
+  inside the influence distance, and reads witness points only for the pairs inside it. The result is a
+  :class:`NearSet` of arrays (what the filter's vectorised rows take); :meth:`CollisionModel.near_pairs` gives
+  the same pairs as a list of :class:`NearPair`.
 
 Distances are between surfaces (capsule and sphere radii included) and signed: negative when the shapes
 overlap. The paper measures from the obstacle centre to the link's centre line; ours is that distance minus
@@ -91,6 +93,81 @@ class NearPair(NamedTuple):
     point_other: np.ndarray
     normal: np.ndarray
     info: PairInfo
+
+
+#: Pair kinds, in the order :class:`NearSet` keeps them.
+KINDS = ("obstacle", "table", "self")
+
+
+class NearSet(NamedTuple):
+    """The pairs inside the influence distance as arrays (k pairs), from :meth:`CollisionModel.near_set`.
+
+    Rows are ordered by kind (obstacle pairs, then table, then self-collision); :meth:`of` selects one kind.
+
+    Attributes:
+        index: Row of each pair in :attr:`CollisionModel.pairs`, shape (k,).
+        distance: Signed surface distance [m], shape (k,).
+        point_robot: Witness point on the robot capsule [m], shape (k, 3).
+        point_other: Witness point on the other shape [m], shape (k, 3); read from Coal for self pairs, and
+            ``point_robot + distance * normal`` (the same point, as Coal places it) for obstacle and table pairs.
+        normal: Coal's normal from the robot capsule toward the other shape, shape (k, 3).
+        frame: Frame id of the robot capsule's link, shape (k,).
+        other_frame: Frame id of the other capsule's link for self pairs, else -1, shape (k,).
+        obstacle: Obstacle index for obstacle pairs, else -1, shape (k,).
+        bounds: ``{kind: (start, stop)}``: the rows of each kind.
+    """
+
+    index: np.ndarray
+    distance: np.ndarray
+    point_robot: np.ndarray
+    point_other: np.ndarray
+    normal: np.ndarray
+    frame: np.ndarray
+    other_frame: np.ndarray
+    obstacle: np.ndarray
+    bounds: dict[str, tuple[int, int]]
+
+    @property
+    def size(self) -> int:
+        """Number of pairs."""
+        return int(self.index.shape[0])
+
+    def of(self, kind: str) -> NearSet:
+        """The pairs of one kind (views, no copies)."""
+        start, stop = self.bounds.get(kind, (0, 0))
+        cut = slice(start, stop)
+        return NearSet(
+            self.index[cut],
+            self.distance[cut],
+            self.point_robot[cut],
+            self.point_other[cut],
+            self.normal[cut],
+            self.frame[cut],
+            self.other_frame[cut],
+            self.obstacle[cut],
+            {kind: (0, stop - start)},
+        )
+
+    @classmethod
+    def from_pairs(cls, pairs: Sequence[NearPair], frame_ids: dict[str, int]) -> NearSet:
+        """A NearSet of ``pairs`` (sorted by kind), with frame ids from ``frame_ids`` (link name -> id)."""
+        ordered = sorted(pairs, key=lambda p: KINDS.index(p.info.kind))
+        bounds: dict[str, tuple[int, int]] = {}
+        for row, p in enumerate(ordered):
+            start, _ = bounds.get(p.info.kind, (row, row))
+            bounds[p.info.kind] = (start, row + 1)
+        k = len(ordered)
+        return cls(
+            np.array([p.index for p in ordered], dtype=int),
+            np.array([p.distance for p in ordered], dtype=float),
+            np.array([p.point_robot for p in ordered], dtype=float).reshape(k, 3),
+            np.array([p.point_other for p in ordered], dtype=float).reshape(k, 3),
+            np.array([p.normal for p in ordered], dtype=float).reshape(k, 3),
+            np.array([frame_ids[p.info.link] for p in ordered], dtype=int),
+            np.array([frame_ids[p.info.other_link] if p.info.other_link else -1 for p in ordered], dtype=int),
+            np.array([p.info.obstacle for p in ordered], dtype=int),
+            bounds,
+        )
 
 
 class Distances(NamedTuple):
@@ -191,6 +268,10 @@ class CollisionModel:
 
         self.geometry_model = gm
         self.pairs: tuple[PairInfo, ...] = tuple(pairs)
+        frame_of = robot.model.getFrameId
+        self._pair_frame = np.array([frame_of(p.link) for p in pairs], dtype=int)
+        self._pair_other_frame = np.array([frame_of(p.other_link) if p.other_link else -1 for p in pairs], dtype=int)
+        self._pair_obstacle = np.array([p.obstacle for p in pairs], dtype=int)
         self._all_data = pin.GeometryData(gm)
         for req in self._all_data.distanceRequests:
             req.enable_signed_distance = True
@@ -209,12 +290,13 @@ class CollisionModel:
         self._feature_results = [list(gd.distanceResults) for gd in self._feature_data]
         self._all_results = self._all_data.distanceResults
         self._obstacle_ids = obstacle_ids
-        self._obstacles = obstacles
+        self._set_obstacle_state(obstacles)
         # near_pairs: one GeometryData per group (each obstacle, the table, self-collision), its pairs active.
         groups: list[list[int]] = [[i for i, p in enumerate(pairs) if p.obstacle == k] for k in range(len(obstacles))]
         groups.append([i for i, p in enumerate(pairs) if p.kind == "table"])
         groups.append([i for i, p in enumerate(pairs) if p.kind == "self"])
-        self._groups: list[tuple[pin.GeometryData, object, tuple[int, ...]]] = []
+        # (GeometryData, its results, members, kind, obstacle index), in KINDS order.
+        self._groups: list[tuple[pin.GeometryData, list[coal.DistanceResult], tuple[int, ...], str, int]] = []
         for members in groups:
             if not members:
                 continue
@@ -224,13 +306,16 @@ class CollisionModel:
             gd.deactivateAllCollisionPairs()
             for index in members:
                 gd.activateCollisionPair(index)
-            self._groups.append((gd, gd.distanceResults, tuple(members)))
+            first = pairs[members[0]]
+            # A plain list of the (live) result objects: indexing it is cheaper than indexing the bound vector.
+            self._groups.append((gd, list(gd.distanceResults), tuple(members), first.kind, first.obstacle))
 
     # -- obstacles ------------------------------------------------------------------------------------------------
 
     @property
     def obstacles(self) -> tuple[Sphere, ...]:
-        """The current obstacle spheres."""
+        """The current obstacle spheres (their velocities also as :attr:`obstacle_velocities`, (n, 3) [m/s],
+        and :attr:`obstacles_moving`, whether any is non-zero)."""
         return self._obstacles
 
     def set_obstacles(self, obstacles: Sequence[Sphere]) -> None:
@@ -245,7 +330,12 @@ class CollisionModel:
             return
         for gid, obs in zip(self._obstacle_ids, obstacles, strict=True):
             self.geometry_model.geometryObjects[gid].placement = pin.SE3(np.eye(3), obs.center)
+        self._set_obstacle_state(obstacles)
+
+    def _set_obstacle_state(self, obstacles: tuple[Sphere, ...]) -> None:
         self._obstacles = obstacles
+        self.obstacle_velocities = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 3)
+        self.obstacles_moving = bool(np.any(self.obstacle_velocities))
 
     # -- queries --------------------------------------------------------------------------------------------------
 
@@ -288,34 +378,80 @@ class CollisionModel:
             self.pairs,
         )
 
-    def near_pairs(self, q: object, influence_m: float) -> tuple[float, list[NearPair]]:
+    def near_set(self, q: object, influence_m: float, jacobians: bool = False) -> tuple[float, NearSet]:
         """The smallest signed distance [m] over all pairs and every pair closer than ``influence_m`` [m].
 
-        Runs forward kinematics at ``q`` [rad] into the robot's ``data``. Returns ``(inf, [])`` without pairs.
+        Runs forward kinematics at ``q`` [rad] into the robot's ``data``; with ``jacobians`` it runs
+        ``computeJointJacobians`` and ``updateFramePlacements`` instead, so that frame Jacobians can be read
+        at ``q`` afterwards (what the safety filter needs next). Returns ``(inf, empty)`` without pairs.
         """
         q = self.robot.check_q(q)
         model, data, gm = self.robot.model, self.robot.data, self.geometry_model
-        pairs = self.pairs
-        nearest = math.inf
-        near: list[NearPair] = []
-        if not self._groups:
+        if jacobians:
+            pin.computeJointJacobians(model, data, q)
+            pin.updateFramePlacements(model, data)
+        else:
             pin.forwardKinematics(model, data, q)
-            return nearest, near
-        pin.forwardKinematics(model, data, q)
-        for gd, results, members in self._groups:
+        nearest = math.inf
+        index: list[int] = []
+        dist: list[float] = []
+        p_robot: list[np.ndarray] = []
+        p_other: list[np.ndarray] = []
+        normal: list[np.ndarray] = []
+        bounds: dict[str, tuple[int, int]] = {}
+        for gd, results, members, kind, _ in self._groups:
             pin.updateGeometryPlacements(model, data, gm, gd)
             best = results[pin.computeDistances(gm, gd)].min_distance
-            nearest = min(nearest, best)
+            if best < nearest:
+                nearest = best
             if best >= influence_m:
                 continue
-            for index in members:
-                res = results[index]
+            start = bounds[kind][0] if kind in bounds else len(index)
+            both = kind == "self"  # the other witness point moves only for self pairs; else p_o = p_r + d n
+            for i in members:
+                res = results[i]
                 d = res.min_distance
                 if d < influence_m:
-                    near.append(
-                        NearPair(index, d, res.getNearestPoint1(), res.getNearestPoint2(), res.normal, pairs[index])
-                    )
-        return nearest, near
+                    index.append(i)
+                    dist.append(d)
+                    p_robot.append(res.getNearestPoint1())
+                    normal.append(res.normal)
+                    if both:
+                        p_other.append(res.getNearestPoint2())
+            bounds[kind] = (start, len(index))
+        k = len(index)
+        if k == 0:
+            empty = np.empty((0, 3))
+            none = np.empty(0, dtype=int)
+            return nearest, NearSet(none, np.empty(0), empty, empty, empty, none, none, none, {})
+        rows = np.array(index)
+        distance, point, direction = np.array(dist), np.array(p_robot), np.array(normal)
+        other = point + distance[:, None] * direction
+        if p_other:
+            start, stop = bounds["self"]
+            other[start:stop] = p_other
+        return nearest, NearSet(
+            rows,
+            distance,
+            point,
+            other,
+            direction,
+            self._pair_frame[rows],
+            self._pair_other_frame[rows],
+            self._pair_obstacle[rows],
+            bounds,
+        )
+
+    def near_pairs(self, q: object, influence_m: float) -> tuple[float, list[NearPair]]:
+        """:meth:`near_set` as a list of :class:`NearPair` (for tools and tests; the filter uses the arrays)."""
+        nearest, near = self.near_set(q, influence_m)
+        pairs = self.pairs
+        return nearest, [
+            NearPair(int(i), float(d), a, b, n, pairs[i])
+            for i, d, a, b, n in zip(
+                near.index.tolist(), near.distance, near.point_robot, near.point_other, near.normal, strict=True
+            )
+        ]
 
     def min_distance(self, q: object) -> float:
         """Smallest signed distance [m] over all pairs (``inf`` when there are none)."""

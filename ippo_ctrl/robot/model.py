@@ -123,6 +123,14 @@ class RobotModel:
         )
         #: Collision capsules of the links present in this model, in URDF order.
         self.capsules: tuple[CapsuleGeometry, ...] = tuple(c for c in capsules if c.link in self.link_names)
+        #: ``frame_support[f, i]`` is 1 when velocity ``i`` moves frame ``f`` (its joint supports the frame), else
+        #: 0: a world-frame joint Jacobian times this row is the frame's Jacobian (the distance rows use it).
+        model = self.model
+        self.frame_support = np.zeros((len(model.frames), model.nv))
+        for f, frame in enumerate(model.frames):
+            for j in model.supports[frame.parentJoint]:
+                if j > 0:
+                    self.frame_support[f, model.idx_vs[j] : model.idx_vs[j] + model.nvs[j]] = 1.0
 
     @classmethod
     def from_name(cls, name: str = "ur5e") -> RobotModel:

@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
-import pinocchio as pin
 
-from ippo_ctrl.robot.collision import NearPair
+from ippo_ctrl.robot.collision import NearSet
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.safety.constraint import Constraint
 
@@ -40,62 +37,64 @@ class DamperParams(NamedTuple):
 DEGENERATE_ROW = (0.0, -1.0)
 
 
-def unit_normal(pair: NearPair) -> np.ndarray | None:
-    """The pair's normal, or the witness-point direction when Coal's is degenerate; ``None`` if both are."""
-    n0, n1, n2 = (float(v) for v in pair.normal)
-    norm = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-    if math.isfinite(norm) and norm > 0.5:
-        return np.array([n0 / norm, n1 / norm, n2 / norm])
-    diff = np.asarray(pair.point_other, dtype=float) - np.asarray(pair.point_robot, dtype=float)
-    norm = math.sqrt(float(diff @ diff))
-    if math.isfinite(norm) and norm > 1e-9 and math.isfinite(pair.distance):
-        return diff / norm if pair.distance >= 0 else -diff / norm
-    return None
+def unit_normals(near: NearSet) -> tuple[np.ndarray, np.ndarray]:
+    """Each pair's unit normal (k, 3), or the witness-point direction where Coal's is degenerate; and a mask of
+    the pairs for which both are degenerate (their normal is left at 0)."""
+    normal = near.normal
+    norm = np.sqrt(np.einsum("ij,ij->i", normal, normal))
+    good = np.isfinite(norm) & (norm > 0.5)
+    if good.all():
+        return normal / norm[:, None], ~good
+    normal = np.where(good[:, None], normal, 0.0) / np.where(good, norm, 1.0)[:, None]
+    bad = ~good
+    diff = near.point_other[bad] - near.point_robot[bad]
+    length = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+    distance = near.distance[bad]
+    usable = np.isfinite(length) & (length > 1e-9) & np.isfinite(distance)
+    sign = np.where(distance >= 0, 1.0, -1.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        fallback = diff * (sign / length)[:, None]
+    normal[bad] = np.where(usable[:, None], fallback, 0.0)
+    bad[bad] = ~usable
+    return normal, bad
 
 
 def approach_bounds(
-    distance: np.ndarray, clearance_m: float, decel: np.ndarray, reaction_s: float, damper_time_s: float
+    distance: np.ndarray, clearance_m: float | np.ndarray, decel: np.ndarray, reaction_s: float, damper_time_s: float
 ) -> np.ndarray:
     """:func:`~ippo_ctrl.safety.constraint.approach_bound` for arrays of distances [m] and decelerations."""
     gap = np.maximum(distance - clearance_m, 0.0)
     at = decel * reaction_s
-    return np.minimum(gap / damper_time_s, -at + np.sqrt(at * at + 2.0 * decel * gap))
+    return np.minimum(gap / damper_time_s, np.sqrt(at * at + 2.0 * decel * gap) - at)
 
 
-def _gradients(
-    robot: RobotModel,
-    pairs: list[NearPair],
-    frame_ids: dict[str, int],
-    normals: np.ndarray,
-    link_of: Callable[[NearPair], str],
-    point_of: Callable[[NearPair], np.ndarray],
-) -> np.ndarray:
-    """``n^T J_p`` (k, nq) for each pair's witness point, one frame Jacobian per distinct link."""
-    model, data = robot.model, robot.data
-    jacobians: dict[int, np.ndarray] = {}
-    stack = np.empty((len(pairs), 6, robot.nq))
-    offsets = np.empty((len(pairs), 3))
-    for i, pair in enumerate(pairs):
-        fid = frame_ids[link_of(pair)]
-        jac = jacobians.get(fid)
-        if jac is None:
-            jac = jacobians[fid] = pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
-        stack[i] = jac
-        offsets[i] = np.asarray(point_of(pair), dtype=float) - data.oMf[fid].translation
-    # n^T J_p = [n; r x n]^T J  (see ippo_ctrl.safety._jacobians.distance_gradient)
-    w = np.concatenate([normals, np.cross(offsets, normals)], axis=1)  # (k, 6)
-    return np.einsum("ij,ijk->ik", w, stack)
+def _gradients(robot: RobotModel, frames: np.ndarray, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """``n^T J_p`` (k, nq) for each witness point ``p`` fixed to its frame.
+
+    Pinocchio's world-frame joint Jacobian ``data.J`` (6, nv) gives column ``i`` as the spatial velocity
+    ``(v_i, w_i)`` at the world origin, so the point moves at ``v_i + w_i x p`` and
+    ``n^T J_p[:, i] = n^T v_i + (p x n)^T w_i`` for the joints that move the frame (``robot.frame_support``),
+    0 for the others: one (k, 6) x (6, nv) product for all pairs. Reads the Jacobians of the last
+    ``computeJointJacobians`` at the command.
+    """
+    w = np.empty((frames.shape[0], 6))
+    w[:, :3] = normals
+    p0, p1, p2 = points[:, 0], points[:, 1], points[:, 2]
+    n0, n1, n2 = normals[:, 0], normals[:, 1], normals[:, 2]
+    w[:, 3] = p1 * n2 - p2 * n1
+    w[:, 4] = p2 * n0 - p0 * n2
+    w[:, 5] = p0 * n1 - p1 * n0
+    return (w @ robot.data.J) * robot.frame_support[frames]
 
 
 def damper_rows(
     robot: RobotModel,
-    pairs: list[NearPair],
-    frame_ids: dict[str, int],
+    near: NearSet,
     qd: np.ndarray,
-    clearance_m: float,
+    clearance_m: float | np.ndarray,
     params: DamperParams,
-    other_velocity: list[np.ndarray] | None = None,
-    relative: bool = False,
+    other_velocity: np.ndarray | None = None,
+    relative: bool | slice = False,
 ) -> Constraint:
     """One or two rows per pair: the damper row and, with a lead time, its jerk-aware twin.
 
@@ -110,32 +109,28 @@ def damper_rows(
       approach's deceleration build up only gradually; this row starts the braking ``t_l`` early, so the
       damper row never has to change the speed faster than the jerk limit allows.
 
+    ``clearance_m`` [m] is one value or one per pair; ``other_velocity`` (k, 3) [m/s] is the velocity ``v_b``
+    of each pair's other shape (moving obstacles); ``relative`` subtracts the other capsule's Jacobian (self
+    pairs): for every pair (``True``) or for the pairs of a slice. The frame Jacobians are those of the last
+    ``computeJointJacobians`` at the command (``CollisionModel.near_set(..., jacobians=True)``).
+
     Since ``v_max(d) <= (d - d_s) / tau`` and ``tau >= dt``, the next cycle never crosses the clearance
     (to first order in ``dt``).
     """
     nq = robot.nq
-    k = len(pairs)
+    k = near.size
     if k == 0:
         return Constraint.empty(nq)
-    # Gather the pairs, then compute every row at once (Python touches each pair only to read it).
-    normals = np.empty((k, 3))
-    usable = np.ones(k, dtype=bool)
-    for i, pair in enumerate(pairs):
-        n = unit_normal(pair)
-        if n is None:
-            usable[i] = False
-            normals[i] = 0.0
-        else:
-            normals[i] = n
-    g = _gradients(robot, pairs, frame_ids, normals, lambda p: p.info.link, lambda p: p.point_robot)
-    if relative:
-        g -= _gradients(robot, pairs, frame_ids, normals, lambda p: p.info.other_link or "", lambda p: p.point_other)
-    distance = np.array([p.distance for p in pairs])
-    shift = (
-        np.einsum("ij,ij->i", normals, np.asarray(other_velocity, dtype=float))
-        if other_velocity is not None
-        else np.zeros(k)
-    )
+    # Every row at once: Python touches the pairs only through the arrays of the NearSet.
+    normals, unusable = unit_normals(near)
+    g = _gradients(robot, near.frame, near.point_robot, normals)
+    if relative is True:
+        g -= _gradients(robot, near.other_frame, near.point_other, normals)
+    elif isinstance(relative, slice) and relative.stop > relative.start:
+        cut = relative
+        g[cut] -= _gradients(robot, near.other_frame[cut], near.point_other[cut], normals[cut])
+    distance = near.distance
+    shift = np.einsum("ij,ij->i", normals, other_velocity) if other_velocity is not None else 0.0
     decel = params.decel_fraction * (np.abs(g) @ params.joint_accel)
     bound = approach_bounds(distance, clearance_m, decel, params.reaction_s, params.damper_time_s)
     lead = params.lead_s / params.dt_s
@@ -149,9 +144,9 @@ def damper_rows(
         h = np.empty(2 * k)
         h[0::2] = bound + shift
         h[1::2] = bound_ahead + shift + lead * g_qd
-        bad = np.repeat(~usable, 2)
+        bad = np.repeat(unusable, 2)
     else:
-        G, h, bad = g, bound + shift, ~usable
+        G, h, bad = g, bound + shift, unusable
     if np.any(bad):
         G[bad] = DEGENERATE_ROW[0]
         h[bad] = DEGENERATE_ROW[1]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ippo_ctrl.safety.constraint import Constraint, MotionState, unit_rows
+from ippo_ctrl.safety.constraint import Constraint, MotionState, box
 
 
 def acceleration_limit(state: MotionState, a_max: np.ndarray, dt_s: float) -> Constraint:
@@ -12,6 +12,10 @@ def acceleration_limit(state: MotionState, a_max: np.ndarray, dt_s: float) -> Co
 
     Rows: ``x <= qd + a_max dt`` and ``-x <= -qd + a_max dt`` [rad/s].
     """
-    n = state.qd.shape[0]
+    return box(*acceleration_bounds(state, a_max, dt_s))
+
+
+def acceleration_bounds(state: MotionState, a_max: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`acceleration_limit` as per-joint bounds ``(lo, hi)`` on ``x`` [rad/s]: what the filter stacks."""
     step = a_max * dt_s
-    return Constraint(unit_rows(n, (1.0, -1.0)), np.concatenate([state.qd + step, -state.qd + step]))
+    return state.qd - step, state.qd + step

@@ -104,6 +104,11 @@ def unit_rows(n: int, signs: tuple[float, ...]) -> np.ndarray:
     return out
 
 
+def box(lo: np.ndarray, hi: np.ndarray) -> Constraint:
+    """The per-joint bounds ``lo <= x <= hi`` as rows: ``[I; -I] x <= [hi; -lo]`` (``G`` from :func:`unit_rows`)."""
+    return Constraint(unit_rows(lo.shape[0], (1.0, -1.0)), np.concatenate([hi, -lo]))
+
+
 def box_signs(G: np.ndarray) -> tuple[float, ...] | None:
     """The block signs if ``G`` is an array from :func:`unit_rows`, else ``None``."""
     return _UNIT_SIGNS.get(id(G))

@@ -17,27 +17,25 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
+from ctypes import c_int
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import daqp
 import numpy as np
 import qpsolvers
 
 from ippo_ctrl.exceptions import ConfigurationError
-from ippo_ctrl.robot.collision import CollisionModel, NearPair
+from ippo_ctrl.robot.collision import KINDS, CollisionModel, NearSet
 from ippo_ctrl.robot.model import JointLimits, RobotModel
-from ippo_ctrl.safety._jacobians import compute_jacobians
+from ippo_ctrl.safety import _kernels as kernels
 from ippo_ctrl.safety._pair_rows import DamperParams
-from ippo_ctrl.safety.acceleration_limit import acceleration_limit
-from ippo_ctrl.safety.constraint import Constraint, MotionState, box_signs
-from ippo_ctrl.safety.jerk_limit import jerk_limit
-from ippo_ctrl.safety.obstacle_clearance import obstacle_clearance
-from ippo_ctrl.safety.position_limit import position_limit
-from ippo_ctrl.safety.self_collision import self_collision
-from ippo_ctrl.safety.table_clearance import table_clearance
-from ippo_ctrl.safety.velocity_limit import velocity_limit
+from ippo_ctrl.safety.constraint import Constraint, MotionState, box, box_signs
 
-#: The QP solvers the filter accepts (all through qpsolvers). ``benchmarks/bench_controller.py`` compares them.
+#: The QP solvers the filter accepts. ``osqp`` and ``proxqp`` are called through qpsolvers; ``daqp`` (the default)
+#: gets the stacked arrays handed to ``daqp.solve`` exactly as qpsolvers' own daqp backend stacks them, without
+#: qpsolvers' problem and solution bookkeeping, which costs more than the solve itself on our 6-variable QPs
+#: (``benchmarks/bench_controller.py`` measures both; ``tests/test_safety_filter.py`` checks they agree).
 SOLVERS = ("daqp", "osqp", "proxqp")
 #: Tight tolerances for the iterative solvers: the filter checks every solution against ``G x <= h``.
 SOLVER_OPTIONS: dict[str, dict[str, object]] = {
@@ -229,34 +227,99 @@ def with_slack(qp: QP, slack_weight: float = 1e6) -> QP:
     return QP(P, np.concatenate([qp.c, np.zeros(m)]), G, qp.h, lb, ub, qp.labels)
 
 
-def solve_qp(qp: QP, solver: str = "daqp", initvals: np.ndarray | None = None) -> QPSolution:
-    """Solve ``qp`` with ``solver`` through qpsolvers and check the answer; never raises on a solver failure."""
-    arrays = (qp.P, qp.c, qp.G, qp.h, qp.lb, qp.ub)
-    if any(np.isnan(a).any() for a in arrays) or not all(np.isfinite(a).all() for a in arrays[:4]):
+def solve_qp(qp: QP, solver: str = "daqp", initvals: np.ndarray | None = None, direct: bool = True) -> QPSolution:
+    """Solve ``qp`` with ``solver`` and check the answer; never raises on a solver failure.
+
+    ``direct`` (the default) hands a ``daqp`` problem straight to the daqp binding; ``direct=False`` (or any
+    other solver) goes through ``qpsolvers.solve_problem``.
+    """
+    defect = kernels.qp_defect(qp.P, qp.c, qp.G, qp.h, qp.lb, qp.ub)
+    if defect == 1:
         return QPSolution("non_finite", None, 0.0, "the QP holds NaN or an infinite cost or row")
-    if np.any(qp.lb > qp.ub):
-        j = int(np.argmax(qp.lb - qp.ub))
+    if defect > 1:
+        j = defect - 2
         return QPSolution("infeasible", None, 0.0, f"joint {j}: bounds {qp.lb[j]:.6g} > {qp.ub[j]:.6g}")
     has_rows = qp.G.shape[0] > 0
-    problem = qpsolvers.Problem(qp.P, qp.c, qp.G if has_rows else None, qp.h if has_rows else None, lb=qp.lb, ub=qp.ub)
     start = time.perf_counter()
     try:
-        solution = qpsolvers.solve_problem(problem, solver=solver, initvals=initvals, **SOLVER_OPTIONS[solver])
+        if solver == "daqp" and direct:
+            x = _solve_daqp(qp)
+        else:
+            problem = qpsolvers.Problem(
+                qp.P, qp.c, qp.G if has_rows else None, qp.h if has_rows else None, lb=qp.lb, ub=qp.ub
+            )
+            solution = qpsolvers.solve_problem(problem, solver=solver, initvals=initvals, **SOLVER_OPTIONS[solver])
+            x = solution.x if solution.found else None
     except Exception as exc:  # a solver's own error must not escape the 500 Hz loop
         return QPSolution("failed", None, time.perf_counter() - start, f"{solver} raised {exc!r}")
     elapsed = time.perf_counter() - start
-    x = solution.x
-    if not solution.found or x is None:
+    if x is None:
         return QPSolution("infeasible", None, elapsed, f"{solver} found no solution")
     x = np.asarray(x, dtype=float)
-    if not np.all(np.isfinite(x)):
+    if not math.isfinite(float(x.sum())):
         return QPSolution("non_finite", None, elapsed, f"{solver} returned {x.tolist()}")
-    x = np.minimum(np.maximum(x, qp.lb), qp.ub)  # remove the solver's tolerance on the bounds exactly
-    if has_rows:
-        excess = float(np.max(qp.G @ x - qp.h))
-        if excess > FEASIBILITY_TOL:
-            return QPSolution("infeasible", None, elapsed, f"{solver}'s solution violates a row by {excess:.3g}")
+    x, excess = kernels.clamp_and_excess(x, qp.lb, qp.ub, qp.G, qp.h)  # the solver's tolerance on the bounds
+    if excess > FEASIBILITY_TOL:
+        return QPSolution("infeasible", None, elapsed, f"{solver}'s solution violates a row by {excess:.3g}")
     return QPSolution("optimal", x, elapsed)
+
+
+#: What daqp takes for an infinite bound.
+_DAQP_INF = 1e30
+
+
+def _solve_daqp(qp: QP) -> np.ndarray | None:
+    """``daqp.solve`` on ``qp`` as qpsolvers' daqp backend calls it: the bounds as its first ``n`` simple
+    constraints, the rows of ``G`` after them (all inequalities). ``None`` when daqp finds no solution."""
+    upper, lower = kernels.daqp_limits(qp.lb, qp.ub, qp.h, _DAQP_INF)
+    x, _, exitflag, _ = daqp.solve(qp.P, qp.c, qp.G, upper, lower, np.zeros(upper.shape[0], dtype=c_int))
+    return x if exitflag > 0 else None
+
+
+class Stack(NamedTuple):
+    """Every constraint at one command, stacked as the QP takes them (from :meth:`SafetyFilter.stack`).
+
+    Attributes:
+        bound_labels: Labels of the per-joint limits (``"position"``, ``"velocity"``, ...).
+        lo, hi: Their bounds on ``x`` [rad/s], shape (len(bound_labels), nq).
+        lb, ub: The intersection: ``lb <= x <= ub`` [rad/s], shape (nq,).
+        rows: The distance constraints (``"obstacle"``, ``"table"``, ``"self"``) that have rows.
+        G, h: Their rows stacked, ``G x <= h``; ``labels[i]`` names row ``i``.
+        row_group: For each row, the index of its constraint in ``rows``.
+        nearest: Smallest signed distance over all pairs at the command [m].
+        intrusion: The first pair found inside its clearance, described, or ''.
+        near: The pairs inside the influence distance.
+    """
+
+    bound_labels: tuple[str, ...]
+    lo: np.ndarray
+    hi: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+    rows: tuple[tuple[str, Constraint], ...]
+    G: np.ndarray
+    h: np.ndarray
+    labels: tuple[str, ...]
+    row_group: np.ndarray
+    nearest: float
+    intrusion: str
+    near: NearSet
+
+    def admits(self, x: np.ndarray) -> bool:
+        """Whether ``x`` [rad/s] satisfies every bound and row."""
+        worst, _ = kernels.binding(x, self.lo, self.hi, self.G, self.h, self.row_group, 0.0)
+        return bool(worst <= 0.0)
+
+    def active(self, x: np.ndarray, tol: float = 1e-9) -> tuple[str, ...]:
+        """Labels of the constraints that bind at ``x`` (violation above ``-tol``)."""
+        _, flags = kernels.binding(x, self.lo, self.hi, self.G, self.h, self.row_group, tol)
+        names = self.bound_labels + tuple(label for label, _ in self.rows)
+        return tuple(name for name, hit in zip(names, flags.tolist(), strict=True) if hit)
+
+    def constraints(self) -> list[tuple[str, Constraint]]:
+        """Every constraint as labelled ``G x <= h`` (the bounds as unit rows), for :func:`build_qp`."""
+        boxes = [(label, box(lo, hi)) for label, lo, hi in zip(self.bound_labels, self.lo, self.hi, strict=True)]
+        return boxes + list(self.rows)
 
 
 class SafetyFilter:
@@ -277,65 +340,124 @@ class SafetyFilter:
         self.limits = limits
         self.config = config
         self.reaction_s = float(np.max(limits.acceleration / limits.jerk))
-        links = {c.link for c in robot.capsules}
-        self._frame_ids = {link: robot.model.getFrameId(link) for link in links}
+        dt, a = config.dt_s, limits.acceleration
+        self._params = {
+            False: DamperParams(dt, a, config.decel_fraction, self.reaction_s, config.damper_time_s, self.reaction_s),
+            True: DamperParams(dt, a, config.emergency_decel_fraction, self.reaction_s, config.damper_time_s, 0.0),
+        }
+        self._need = {
+            "obstacle": config.obstacle_clearance_m,
+            "table": config.table_clearance_m,
+            "self": config.self_clearance_m,
+        }
+        self._P = (1.0 + 1e-6) * np.eye(robot.nq)  # build_qp's cost for weight_ref = 1
+        self._upper_m = limits.upper - config.position_margin_rad
+        self._lower_m = limits.lower + config.position_margin_rad
 
-    def constraints(
-        self, state: MotionState, relaxed: bool = False, near_pairs: tuple[float, list[NearPair]] | None = None
-    ) -> tuple[list[tuple[str, Constraint]], float, str]:
-        """Every constraint at the command ``state``, labelled; the smallest signed distance [m]; an intrusion.
+    def stack(self, state: MotionState, relaxed: bool = False, near: tuple[float, NearSet] | None = None) -> Stack:
+        """Every constraint at the command ``state`` (:class:`Stack`).
 
-        The intrusion describes the first pair found inside its clearance, or is ''. ``relaxed`` uses the
-        emergency deceleration for the distance rows; ``near_pairs`` reuses a ``CollisionModel.near_pairs``
-        result at ``state.q``.
+        ``relaxed`` uses the emergency deceleration for the distance rows; ``near`` reuses a
+        ``CollisionModel.near_set(state.q, influence_m, jacobians=True)`` result (the Jacobians must still be
+        those at ``state.q``).
         """
         cfg, lim, robot = self.config, self.limits, self.robot
-        dt = cfg.dt_s
-        nearest, near = near_pairs if near_pairs is not None else self.collision.near_pairs(state.q, cfg.influence_m)
-        out: list[tuple[str, Constraint]] = [
-            (
-                "position",
-                position_limit(
-                    state, lim.lower, lim.upper, lim.acceleration, dt, self.reaction_s, cfg.position_margin_rad
-                ),
-            ),
-            ("velocity", velocity_limit(state, lim.velocity, lim.acceleration, lim.jerk, dt)),
-            ("acceleration", acceleration_limit(state, lim.acceleration, dt)),
-            ("jerk", jerk_limit(state, lim.jerk, dt)),
-        ]
+        nearest, pairs = near if near is not None else self.collision.near_set(state.q, cfg.influence_m, True)
+        # position_bounds, velocity_bounds, acceleration_bounds and jerk_bounds, compiled (see _kernels).
+        lo, hi, lb, ub = kernels.joint_bounds(
+            state.q, state.qd, state.qdd, self._upper_m, self._lower_m, lim.velocity, lim.acceleration, lim.jerk,
+            cfg.dt_s, self.reaction_s,
+        )  # fmt: skip
+        rows: tuple[tuple[str, Constraint], ...] = ()
         intrusion = ""
-        need = {"obstacle": cfg.obstacle_clearance_m, "table": cfg.table_clearance_m, "self": cfg.self_clearance_m}
-        for p in near:
-            if p.distance < need[p.info.kind]:
-                intrusion = (
-                    f"{p.info.other} is {p.distance:.4g} m from {p.info.capsule}, inside the clearance "
-                    f"(expected >= {need[p.info.kind]} m)"
+        k = pairs.size
+        if k:
+            G, h, rows = self._distance_rows(pairs, state.qd, relaxed)
+            labels = tuple(label for label, c in rows for _ in range(c.G.shape[0]))
+            row_group = np.repeat(np.arange(len(rows)), [c.G.shape[0] for _, c in rows])
+            intrusion = self._intrusion(pairs)
+        else:
+            G, h, labels, row_group = np.empty((0, robot.nq)), np.empty(0), (), np.empty(0, dtype=np.int64)
+        return Stack(
+            ("position", "velocity", "acceleration", "jerk"),
+            lo,
+            hi,
+            lb,
+            ub,
+            rows,
+            G,
+            h,
+            labels,
+            row_group,
+            nearest,
+            intrusion,
+            pairs,
+        )
+
+    def _distance_rows(
+        self, near: NearSet, qd: np.ndarray, relaxed: bool
+    ) -> tuple[np.ndarray, np.ndarray, tuple[tuple[str, Constraint], ...]]:
+        """The obstacle, table and self-collision rows of every near pair in one compiled pass.
+
+        The same rows as :func:`~ippo_ctrl.safety.obstacle_clearance.obstacle_clearance`,
+        :func:`~ippo_ctrl.safety.table_clearance.table_clearance` and
+        :func:`~ippo_ctrl.safety.self_collision.self_collision` called on the pairs of their kind (the one
+        constraint per module; ``tests/test_safety_constraints.py`` checks the identity), without paying the
+        fixed cost of three numpy passes every 2 ms. Returns all rows ``G, h`` and the labelled views per kind.
+        """
+        k = near.size
+        clearance = np.empty(k)
+        relative = np.zeros(k, dtype=np.bool_)
+        for kind, (start, stop) in near.bounds.items():
+            clearance[start:stop] = self._need[kind]
+            if kind == "self":
+                relative[start:stop] = True
+        velocity = np.zeros((k, 3))
+        start, stop = near.bounds.get("obstacle", (0, 0))
+        if self.collision.obstacles_moving and stop > start:
+            velocity[start:stop] = self.collision.obstacle_velocities[near.obstacle[start:stop]]
+        p, robot = self._params[relaxed], self.robot
+        G, h = kernels.distance_rows(
+            near.distance, near.normal, near.point_robot, near.point_other, near.frame, near.other_frame, relative,
+            clearance, velocity, robot.data.J, robot.frame_support, qd, p.joint_accel, p.decel_fraction,
+            p.reaction_s, p.damper_time_s, p.lead_s, p.dt_s,
+        )  # fmt: skip
+        per = G.shape[0] // k  # rows per pair (2 with the lead row)
+        views = tuple(
+            (kind, Constraint(G[per * a : per * b], h[per * a : per * b]))
+            for kind, (a, b) in near.bounds.items()
+            if b > a
+        )
+        return G, h, views
+
+    def _intrusion(self, near: NearSet) -> str:
+        for kind in KINDS:
+            start, stop = near.bounds.get(kind, (0, 0))
+            if start == stop:
+                continue
+            d = near.distance[start:stop]
+            need = self._need[kind]
+            inside = np.flatnonzero(d < need)
+            if inside.size:
+                info = self.collision.pairs[int(near.index[start + inside[0]])]
+                return (
+                    f"{info.other} is {float(d[inside[0]]):.4g} m from {info.capsule}, inside the clearance "
+                    f"(expected >= {need} m)"
                 )
-                break
-        if near:
-            compute_jacobians(robot, state.q)
-            if relaxed:
-                params = DamperParams(
-                    dt, lim.acceleration, cfg.emergency_decel_fraction, self.reaction_s, cfg.damper_time_s, 0.0
-                )
-            else:
-                params = DamperParams(
-                    dt, lim.acceleration, cfg.decel_fraction, self.reaction_s, cfg.damper_time_s, self.reaction_s
-                )
-            obstacle = [p for p in near if p.info.kind == "obstacle"]
-            table = [p for p in near if p.info.kind == "table"]
-            own = [p for p in near if p.info.kind == "self"]
-            ids = self._frame_ids
-            obstacles = self.collision.obstacles
-            out.append(
-                (
-                    "obstacle",
-                    obstacle_clearance(robot, obstacle, obstacles, ids, state.qd, cfg.obstacle_clearance_m, params),
-                )
-            )
-            out.append(("table", table_clearance(robot, table, ids, state.qd, cfg.table_clearance_m, params)))
-            out.append(("self", self_collision(robot, own, ids, state.qd, cfg.self_clearance_m, params)))
-        return out, nearest, intrusion
+        return ""
+
+    def constraints(self, state: MotionState, relaxed: bool = False) -> tuple[list[tuple[str, Constraint]], float, str]:
+        """Every constraint at the command ``state`` as labelled ``G x <= h``; the smallest signed distance [m];
+        an intrusion (the first pair found inside its clearance, described, or ''). See :meth:`stack`."""
+        st = self.stack(state, relaxed)
+        return st.constraints(), st.nearest, st.intrusion
+
+    def qp(self, st: Stack, x_ref: np.ndarray, weight_ref: float = 1.0, task: TaskTerm | None = None) -> QP:
+        """The filter's QP over ``st``: the QP :func:`build_qp` makes of ``st.constraints()`` (same cost and
+        feasible set; ``build_qp`` also folds single-joint rows into the bounds), assembled without parsing."""
+        if task is not None or weight_ref != 1.0:
+            return build_qp(st.constraints(), x_ref, weight_ref, task)
+        return QP(self._P, -(1.0 + 1e-6) * x_ref, st.G, st.h, st.lb, st.ub, st.labels)
 
     def brake(self, state: MotionState, x_brake: np.ndarray) -> FilterResult:
         """The controlled stop's next velocity: closest to ``x_brake`` [rad/s] (the smoother's brake) with the
@@ -343,35 +465,33 @@ class SafetyFilter:
         obstacles as far as the limits allow. Status ``"limited"`` (``active`` ends with ``"slack"`` when a
         distance row could not be met) or a failed status.
         """
-        pairs = self.collision.near_pairs(state.q, self.config.influence_m)
-        constraints, nearest, intrusion = self.constraints(state, near_pairs=pairs)
-        qp = build_qp(constraints, x_brake)
+        st = self.stack(state)
+        qp = self.qp(st, x_brake)
         n = x_brake.shape[0]
         sol = solve_qp(with_slack(qp) if qp.G.shape[0] else qp, self.config.solver)
         if sol.status != "optimal" or sol.x is None:
-            return FilterResult(sol.status, None, nearest, (), sol.solve_time_s, sol.message, intrusion)
+            return FilterResult(sol.status, None, st.nearest, (), sol.solve_time_s, sol.message, st.intrusion)
         x = sol.x[:n]
         missed = qp.G.shape[0] > 0 and float(np.max(qp.G @ x - qp.h)) > FEASIBILITY_TOL
-        active = tuple(label for label, c in constraints if c.violation(x) > -1e-9) + (("slack",) if missed else ())
-        return FilterResult("limited", x, nearest, active, sol.solve_time_s, intrusion=intrusion)
+        active = st.active(x) + (("slack",) if missed else ())
+        return FilterResult("limited", x, st.nearest, active, sol.solve_time_s, intrusion=st.intrusion)
 
     def filter(
         self, state: MotionState, x_ref: np.ndarray, task: TaskTerm | None = None, weight_ref: float = 1.0
     ) -> FilterResult:
         """The safe next velocity closest to ``x_ref`` [rad/s] (and to the task term, when given)."""
-        pairs = self.collision.near_pairs(state.q, self.config.influence_m)
-        constraints, nearest, intrusion = self.constraints(state, near_pairs=pairs)
-        if task is None and all(c.violation(x_ref) <= 0.0 for _, c in constraints):
-            return FilterResult("ok", x_ref, nearest, (), 0.0, intrusion=intrusion)
-        sol = solve_qp(build_qp(constraints, x_ref, weight_ref, task), self.config.solver)
+        near = self.collision.near_set(state.q, self.config.influence_m, jacobians=True)
+        st = self.stack(state, near=near)
+        if task is None and st.admits(x_ref):
+            return FilterResult("ok", x_ref, st.nearest, (), 0.0, intrusion=st.intrusion)
+        sol = solve_qp(self.qp(st, x_ref, weight_ref, task), self.config.solver)
         extra: tuple[str, ...] = ()
-        if sol.status == "infeasible" and pairs[1]:
-            constraints, _, _ = self.constraints(state, relaxed=True, near_pairs=pairs)
-            retry = solve_qp(build_qp(constraints, x_ref, weight_ref, task), self.config.solver)
+        if sol.status == "infeasible" and st.near.size:
+            st = self.stack(state, relaxed=True, near=near)
+            retry = solve_qp(self.qp(st, x_ref, weight_ref, task), self.config.solver)
             sol = retry._replace(solve_time_s=sol.solve_time_s + retry.solve_time_s)
             extra = ("relaxed",)
         if sol.status != "optimal" or sol.x is None:
-            return FilterResult(sol.status, None, nearest, extra, sol.solve_time_s, sol.message, intrusion)
+            return FilterResult(sol.status, None, st.nearest, extra, sol.solve_time_s, sol.message, st.intrusion)
         x = sol.x
-        active = tuple(label for label, c in constraints if c.violation(x) > -1e-9) + extra
-        return FilterResult("limited", x, nearest, active, sol.solve_time_s, intrusion=intrusion)
+        return FilterResult("limited", x, st.nearest, st.active(x) + extra, sol.solve_time_s, intrusion=st.intrusion)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ippo_ctrl.safety.constraint import Constraint, MotionState, unit_rows
+from ippo_ctrl.safety.constraint import Constraint, MotionState, box
 
 
 def jerk_limit(state: MotionState, j_max: np.ndarray, dt_s: float) -> Constraint:
@@ -13,7 +13,11 @@ def jerk_limit(state: MotionState, j_max: np.ndarray, dt_s: float) -> Constraint
     Rows: ``x <= qd + qdd dt + j_max dt^2`` and ``-x <= -(qd + qdd dt) + j_max dt^2`` [rad/s]. The smoother
     produces jerk-limited motion; this keeps a command that the filter changed jerk-limited too.
     """
-    n = state.qd.shape[0]
+    return box(*jerk_bounds(state, j_max, dt_s))
+
+
+def jerk_bounds(state: MotionState, j_max: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`jerk_limit` as per-joint bounds ``(lo, hi)`` on ``x`` [rad/s]: what the filter stacks."""
     centre = state.qd + state.qdd * dt_s
     step = j_max * dt_s * dt_s
-    return Constraint(unit_rows(n, (1.0, -1.0)), np.concatenate([centre + step, -centre + step]))
+    return centre - step, centre + step

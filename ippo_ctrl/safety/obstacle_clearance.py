@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ippo_ctrl.robot.collision import NearPair
+from ippo_ctrl.robot.collision import NearSet
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.safety._pair_rows import DamperParams, damper_rows
 from ippo_ctrl.safety.constraint import Constraint
@@ -15,14 +15,13 @@ from ippo_ctrl.shapes import Sphere
 
 def obstacle_clearance(
     robot: RobotModel,
-    pairs: list[NearPair],
+    near: NearSet,
     obstacles: Sequence[Sphere],
-    frame_ids: dict[str, int],
     qd: np.ndarray,
     clearance_m: float,
     params: DamperParams,
 ) -> Constraint:
-    """One row per (capsule, obstacle) pair inside the influence distance (``pairs`` of kind ``"obstacle"``).
+    """One row per (capsule, obstacle) pair inside the influence distance (``near``: pairs of kind ``"obstacle"``).
 
     With ``d`` the Coal surface distance [m], ``n`` the unit normal from the capsule toward the obstacle,
     ``J_p`` the Jacobian of the capsule's witness point and ``v_o`` the obstacle's velocity [m/s], the distance
@@ -36,5 +35,8 @@ def obstacle_clearance(
 
     An obstacle moving toward the arm (``n^T v_o < 0``) makes the arm give way.
     """
-    velocities = [np.asarray(obstacles[p.info.obstacle].velocity, dtype=float) for p in pairs]
-    return damper_rows(robot, pairs, frame_ids, qd, clearance_m, params, other_velocity=velocities)
+    if near.size == 0:
+        return Constraint.empty(robot.nq)
+    velocity = np.array([obstacles[k].velocity for k in near.obstacle.tolist()], dtype=float)
+    moving = bool(np.any(velocity))
+    return damper_rows(robot, near, qd, clearance_m, params, other_velocity=velocity if moving else None)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ippo_ctrl.safety.constraint import Constraint, MotionState, braking_speed, unit_rows
+from ippo_ctrl.safety.constraint import Constraint, MotionState, box, braking_speed
 
 
 def position_limit(
@@ -24,9 +24,20 @@ def position_limit(
     ``q + x dt`` inside the range; the second is the ``qd^2 <= 2 a (q_max - q)`` bound with the reaction time
     ``t_r`` [s] a jerk-limited brake needs.
     """
-    n = state.q.shape[0]
-    d_up = np.maximum(upper - margin_rad - state.q, 0.0)
-    d_lo = np.maximum(state.q - lower - margin_rad, 0.0)
-    h_up = np.minimum(d_up / dt_s, braking_speed(d_up, a_max, reaction_s))
-    h_lo = np.minimum(d_lo / dt_s, braking_speed(d_lo, a_max, reaction_s))
-    return Constraint(unit_rows(n, (1.0, -1.0)), np.concatenate([h_up, h_lo]))
+    return box(*position_bounds(state, lower, upper, a_max, dt_s, reaction_s, margin_rad))
+
+
+def position_bounds(
+    state: MotionState,
+    lower: np.ndarray,
+    upper: np.ndarray,
+    a_max: np.ndarray,
+    dt_s: float,
+    reaction_s: float,
+    margin_rad: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`position_limit` as per-joint bounds ``(lo, hi)`` on ``x`` [rad/s]: what the filter stacks."""
+    q = state.q
+    room = np.maximum(np.stack([upper - margin_rad - q, q - lower - margin_rad]), 0.0)  # (2, nq): up, down
+    speed = np.minimum(room / dt_s, braking_speed(room, a_max, reaction_s))
+    return -speed[1], speed[0]
