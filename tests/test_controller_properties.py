@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from ippo_ctrl.controller import Controller, ControllerConfig, RobotState
@@ -146,6 +146,9 @@ EXAMPLES = int(os.environ.get("IPPO_CTRL_PROPERTY_EXAMPLES", "20"))
     moving=st.booleans(),
     mode=st.sampled_from(["policy", "hybrid"]),
 )
+# Found by the 1e5-cycle run: the arm accelerating into a static obstacle made the lead row ask for a faster
+# drop in acceleration than the jerk limit allows; the filter used to drop the lead rows and later stop short.
+@example(seed=136, kind="seek", moving=True, mode="policy")
 def test_commands_never_break_a_limit_or_a_clearance(
     policy: SeekingPolicy, seed: int, kind: str, moving: bool, mode: str
 ) -> None:

@@ -110,6 +110,21 @@ def test_slack_makes_an_infeasible_row_solvable() -> None:
     assert np.all(np.abs(sol.x[:2]) <= 1.0)
 
 
+def test_slack_on_selected_rows_keeps_the_others_hard() -> None:
+    # Row 0 (x0 + x1 <= -1) conflicts with row 1 (x0 + x1 >= 1); only row 1 may give way.
+    rows = Constraint(np.array([[1.0, 1.0], [-1.0, -1.0]]), np.array([-1.0, -1.0]))
+    box = Constraint(np.vstack([np.eye(2), -np.eye(2)]), np.ones(4))
+    qp = build_qp([("box", box), ("r", rows)], np.zeros(2))
+    soft = with_slack(qp, rows=np.array([False, True]))
+    assert soft.G.shape == (2, 3)  # one slack column
+    sol = solve_qp(soft)
+    assert sol.status == "optimal"
+    x = sol.x[:2]
+    assert x[0] + x[1] <= -1.0 + 1e-9  # the hard row holds, as close to the soft one as it can
+    assert x[0] + x[1] == pytest.approx(-1.0, abs=1e-4)
+    assert sol.x[2] == pytest.approx(1.0 - (x[0] + x[1]), abs=1e-9)  # the slack is the soft row's miss, about 2
+
+
 def _filter(obstacles: list[Sphere]) -> SafetyFilter:
     robot = RobotModel.from_name("ur5e")
     return SafetyFilter(robot, CollisionModel(robot, obstacles), robot.limits, SafetyConfig())

@@ -61,10 +61,11 @@ class SafetyConfig:
             along the pair's distance gradient) that its braking bound assumes; the rest is left to the
             other constraints and the task.
         damper_time_s: Time constant ``tau`` of the velocity damper ``v <= (d - d_s) / tau`` [s].
-        emergency_decel_fraction: When the nominal QP is infeasible (a pair entered the influence distance
-            faster than its braking bound allows while the jerk limit keeps the arm from reacting at once), the
-            filter solves again without the lead rows and with this share for the damper rows. Infeasible
-            again: the caller stops.
+        emergency_decel_fraction: When the nominal QP is infeasible (a lead row asks the approach's
+            acceleration to drop faster than the jerk limit allows, or a pair entered the influence distance
+            faster than its braking bound allows), the filter solves again with this share for the damper rows
+            and the lead rows soft (:func:`with_slack` on those rows only: the approach brakes as hard as the
+            jerk limit allows while every damper row stays hard). Infeasible again: the caller stops.
         position_margin_rad: Distance kept from each joint's position limit [rad] (MoveIt Servo: 0.1).
         solver: QP solver (see :data:`SOLVERS`); ``daqp`` measured fastest here.
     """
@@ -211,20 +212,26 @@ def build_qp(
     return QP(P, c, G, h, lb, ub, tuple(labels))
 
 
-def with_slack(qp: QP, slack_weight: float = 1e6) -> QP:
-    """The same QP with a slack ``s >= 0`` on every row of ``G`` (the bounds stay hard), for braking.
+def with_slack(qp: QP, slack_weight: float = 1e6, rows: np.ndarray | None = None) -> QP:
+    """The same QP with a slack ``s >= 0`` on the rows of ``G`` selected by the mask ``rows`` (default: every
+    row; the bounds and the other rows stay hard).
 
-    Over ``z = (x, s)``: ``min 1/2 x^T P x + c^T x + 1/2 w |s|^2`` s.t. ``G x - s <= h``, ``lb <= x <= ub``,
-    ``s >= 0``. Always feasible when the bounds are; ``s > 0`` says by how much a distance row is missed.
+    Over ``z = (x, s)``: ``min 1/2 x^T P x + c^T x + 1/2 w |s|^2`` s.t. ``G x - E s <= h``, ``lb <= x <= ub``,
+    ``s >= 0`` (``E`` picks the softened rows). With every row soft it is feasible whenever the bounds are;
+    ``s > 0`` says by how much a row is missed. The first ``n`` entries of a solution are ``x``.
     """
     n, m = qp.P.shape[0], qp.G.shape[0]
-    P = np.zeros((n + m, n + m))
+    soft = np.flatnonzero(np.ones(m, dtype=bool) if rows is None else rows)
+    k = soft.shape[0]
+    P = np.zeros((n + k, n + k))
     P[:n, :n] = qp.P
-    P[n:, n:] = slack_weight * np.eye(m)
-    G = np.hstack([qp.G, -np.eye(m)])
-    lb = np.concatenate([qp.lb, np.zeros(m)])
-    ub = np.concatenate([qp.ub, np.full(m, np.inf)])
-    return QP(P, np.concatenate([qp.c, np.zeros(m)]), G, qp.h, lb, ub, qp.labels)
+    P[n:, n:] = slack_weight * np.eye(k)
+    E = np.zeros((m, k))
+    E[soft, np.arange(k)] = 1.0
+    G = np.hstack([qp.G, -E])
+    lb = np.concatenate([qp.lb, np.zeros(k)])
+    ub = np.concatenate([qp.ub, np.full(k, np.inf)])
+    return QP(P, np.concatenate([qp.c, np.zeros(k)]), G, qp.h, lb, ub, qp.labels)
 
 
 def solve_qp(qp: QP, solver: str = "daqp", initvals: np.ndarray | None = None, direct: bool = True) -> QPSolution:
@@ -286,6 +293,7 @@ class Stack(NamedTuple):
         rows: The distance constraints (``"obstacle"``, ``"table"``, ``"self"``) that have rows.
         G, h: Their rows stacked, ``G x <= h``; ``labels[i]`` names row ``i``.
         row_group: For each row, the index of its constraint in ``rows``.
+        lead: Mask of the lead rows (the jerk-aware twin of each damper row) among the rows of ``G``.
         nearest: Smallest signed distance over all pairs at the command [m].
         intrusion: The first pair found inside its clearance, described, or ''.
         near: The pairs inside the influence distance.
@@ -301,6 +309,7 @@ class Stack(NamedTuple):
     h: np.ndarray
     labels: tuple[str, ...]
     row_group: np.ndarray
+    lead: np.ndarray
     nearest: float
     intrusion: str
     near: NearSet
@@ -343,7 +352,9 @@ class SafetyFilter:
         dt, a = config.dt_s, limits.acceleration
         self._params = {
             False: DamperParams(dt, a, config.decel_fraction, self.reaction_s, config.damper_time_s, self.reaction_s),
-            True: DamperParams(dt, a, config.emergency_decel_fraction, self.reaction_s, config.damper_time_s, 0.0),
+            True: DamperParams(
+                dt, a, config.emergency_decel_fraction, self.reaction_s, config.damper_time_s, self.reaction_s
+            ),
         }
         self._need = {
             "obstacle": config.obstacle_clearance_m,
@@ -375,9 +386,13 @@ class SafetyFilter:
             G, h, rows = self._distance_rows(pairs, state.qd, relaxed)
             labels = tuple(label for label, c in rows for _ in range(c.G.shape[0]))
             row_group = np.repeat(np.arange(len(rows)), [c.G.shape[0] for _, c in rows])
+            lead = np.zeros(G.shape[0], dtype=bool)
+            if G.shape[0] == 2 * k:  # damper and lead row per pair, interleaved
+                lead[1::2] = True
             intrusion = self._intrusion(pairs)
         else:
             G, h, labels, row_group = np.empty((0, robot.nq)), np.empty(0), (), np.empty(0, dtype=np.int64)
+            lead = np.zeros(0, dtype=bool)
         return Stack(
             ("position", "velocity", "acceleration", "jerk"),
             lo,
@@ -389,6 +404,7 @@ class SafetyFilter:
             h,
             labels,
             row_group,
+            lead,
             nearest,
             intrusion,
             pairs,
@@ -488,10 +504,10 @@ class SafetyFilter:
         extra: tuple[str, ...] = ()
         if sol.status == "infeasible" and st.near.size:
             st = self.stack(state, relaxed=True, near=near)
-            retry = solve_qp(self.qp(st, x_ref, weight_ref, task), self.config.solver)
+            retry = solve_qp(with_slack(self.qp(st, x_ref, weight_ref, task), rows=st.lead), self.config.solver)
             sol = retry._replace(solve_time_s=sol.solve_time_s + retry.solve_time_s)
             extra = ("relaxed",)
         if sol.status != "optimal" or sol.x is None:
             return FilterResult(sol.status, None, st.nearest, extra, sol.solve_time_s, sol.message, st.intrusion)
-        x = sol.x
+        x = sol.x[: x_ref.shape[0]]
         return FilterResult("limited", x, st.nearest, st.active(x) + extra, sol.solve_time_s, intrusion=st.intrusion)
