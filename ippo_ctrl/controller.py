@@ -10,9 +10,9 @@ One cycle of :meth:`Controller.step`, in order:
    the joint target exactly as ``ippo_ctrl.envs.reach`` maps it (``"delta"``: ``q + max_delta_rad a``;
    ``"absolute"``: ``a`` approached at the speed limit; clipped to the joint range).
 3. **Smoothing**: one Ruckig cycle toward that target (:class:`~ippo_ctrl.smoothing.Smoother`), jerk-limited.
-   In ``"hybrid"`` mode, within ``hybrid_radius_m`` of the target, a model-based task term leads instead:
-   the damped-least-squares joint velocity for the TCP velocity ``k (p_t - p_e)``, reached through Ruckig's
-   velocity interface (so it is jerk-limited before the filter sees it).
+   In ``"hybrid"`` mode, within ``hybrid_radius_m`` of the target (with hysteresis), a model-based task term
+   leads instead: the damped-least-squares joint velocity for the TCP velocity ``k (p_t - p_e)``, reached
+   through Ruckig's velocity interface (so it is jerk-limited before the filter sees it).
 4. **Safety filter**: the smoothed velocity is the QP's reference (:class:`~ippo_ctrl.safety.SafetyFilter`);
    unchanged when it is already safe, else the closest safe velocity.
 5. **Final guard**: the outgoing command is checked against every limit (position, velocity, acceleration,
@@ -48,6 +48,8 @@ MODES = ("policy", "hybrid")
 STATUSES = ("ok", "limited", "stopping", "stopped", "fault")
 #: Relative slack of the final guard's limit checks (floating-point rounding only).
 GUARD_RTOL = 1e-9
+#: In hybrid mode the task term, once leading, hands back to the policy beyond this many hybrid radii.
+HYBRID_EXIT_FACTOR = 2.0
 
 
 class RobotState(NamedTuple):
@@ -122,7 +124,9 @@ class ControllerConfig:
         velocity_scale, acceleration_scale, jerk_scale: Fractions (0, 1] of the robot's limits to enforce.
         safety: Clearances [m], influence distance [m], margins and QP solver (:class:`SafetyConfig`).
         tracking_tolerance_rad: Largest gap between the measured position and the last command [rad].
-        hybrid_radius_m: The task term leads within this TCP distance to the target [m].
+        hybrid_radius_m: The task term takes over within this TCP distance to the target [m] and keeps the lead
+            until the TCP is ``HYBRID_EXIT_FACTOR`` times as far (hysteresis: no chattering at the boundary
+            where the policy and the task term disagree).
         task_gain_per_s: Desired TCP velocity ``v = k (p_t - p_e)`` [1/s] of the task term.
         task_speed_m_s: Cap on that velocity [m/s].
         task_damping: Damping ``lambda`` of the task term's least squares [m] (robust near singularities).
@@ -257,6 +261,7 @@ class Controller:
         """Set the TCP target [m], shape (3,), in the base frame. Raises :class:`InvalidInputError` if malformed."""
         self._target = _validate.vector(xyz, 3, "target").copy()
         self._scene_issue = self._scene_problem()
+        self._task_leads = False
 
     def set_obstacles(self, obstacles: Sequence[Sphere]) -> None:
         """Replace the obstacle spheres (centres [m], radii [m], velocities [m/s]); any time."""
@@ -275,6 +280,7 @@ class Controller:
         self._q_target: np.ndarray | None = None
         self._cycle = 0
         self._stop_reason = ""
+        self._task_leads = False  # hybrid mode: whether the task term has the lead
 
     def resume(self) -> None:
         """Leave a completed stop (status ``"stopped"``); the next cycle checks everything again."""
@@ -349,7 +355,10 @@ class Controller:
         if cfg.mode == "hybrid" and self._target is not None:
             self.robot.forward(cmd.q)
             error = self._target - self.robot.tcp_position_now()
-            if float(np.linalg.norm(error)) < cfg.hybrid_radius_m:
+            distance = float(np.linalg.norm(error))
+            radius = cfg.hybrid_radius_m * (HYBRID_EXIT_FACTOR if self._task_leads else 1.0)
+            self._task_leads = distance < radius
+            if self._task_leads:
                 smoothed = self.smoother.track(cmd, self._task_velocity(cmd.q, error))
         if smoothed is None:
             smoothed = self.smoother.step(cmd, self._q_target)

@@ -253,6 +253,7 @@ def test_filter_rows_are_the_three_clearance_constraints(seed: int) -> None:
     """The filter's one-pass distance rows equal obstacle_clearance, table_clearance and self_collision on the
     pairs of their kind (moving obstacles, the lead row and the relaxed rows included)."""
     from ippo_ctrl.safety import SafetyConfig, SafetyFilter
+    from ippo_ctrl.safety.filter import CLEARANCE_BUFFER_M
 
     rng = np.random.default_rng(seed)
     robot = RobotModel.from_name("ur5e")
@@ -267,13 +268,13 @@ def test_filter_rows_are_the_three_clearance_constraints(seed: int) -> None:
     assert near.size > 0
     for relaxed in (False, True):
         params = f._params[relaxed]
-        s = f.config
+        s, buffer = f.config, CLEARANCE_BUFFER_M  # the filter keeps this beyond each clearance
         expected = {
             "obstacle": obstacle_clearance(
-                robot, near.of("obstacle"), cm.obstacles, st_state.qd, s.obstacle_clearance_m, params
+                robot, near.of("obstacle"), cm.obstacles, st_state.qd, s.obstacle_clearance_m + buffer, params
             ),
-            "table": table_clearance(robot, near.of("table"), st_state.qd, s.table_clearance_m, params),
-            "self": self_collision(robot, near.of("self"), st_state.qd, s.self_clearance_m, params),
+            "table": table_clearance(robot, near.of("table"), st_state.qd, s.table_clearance_m + buffer, params),
+            "self": self_collision(robot, near.of("self"), st_state.qd, s.self_clearance_m + buffer, params),
         }
         got = dict(f._distance_rows(near, st_state.qd, relaxed)[2])
         assert set(got) == {kind for kind, c in expected.items() if not c.inactive}

@@ -45,6 +45,10 @@ SOLVER_OPTIONS: dict[str, dict[str, object]] = {
 }
 #: A solution may exceed a row of ``G x <= h`` by this much [same units as h] before it counts as failed.
 FEASIBILITY_TOL = 1e-7
+#: The distance rows keep this much [m] beyond each clearance. They are first order in ``dt``; over one 2 ms
+#: cycle the distance's curvature costs up to a few micrometres, which would otherwise take a pair a hair
+#: inside its clearance and make the controller's final guard (exact, at the clearance) stop the arm.
+CLEARANCE_BUFFER_M = 2e-5
 
 
 @dataclass(frozen=True)
@@ -425,7 +429,7 @@ class SafetyFilter:
         clearance = np.empty(k)
         relative = np.zeros(k, dtype=np.bool_)
         for kind, (start, stop) in near.bounds.items():
-            clearance[start:stop] = self._need[kind]
+            clearance[start:stop] = self._need[kind] + CLEARANCE_BUFFER_M
             if kind == "self":
                 relative[start:stop] = True
         velocity = np.zeros((k, 3))
