@@ -368,8 +368,19 @@ class SafetyFilter:
             "self": config.self_clearance_m,
         }
         self._P = (1.0 + 1e-6) * np.eye(robot.nq)  # build_qp's cost for weight_ref = 1
+        # Per pair of the collision model: its clearance, the distance its rows keep, whether both points move.
+        # (The pairs are fixed when the obstacle count is: CollisionModel.set_obstacles rebuilds otherwise.)
+        self._pair_tables()
         self._upper_m = limits.upper - config.position_margin_rad
         self._lower_m = limits.lower + config.position_margin_rad
+
+    def _pair_tables(self) -> None:
+        pairs = self.collision.pairs
+        self._pairs_seen = pairs
+        self._pair_clearance = np.array([self._need[p.kind] for p in pairs])
+        self._pair_row_clearance = self._pair_clearance + CLEARANCE_BUFFER_M
+        self._pair_relative = np.array([p.kind == "self" for p in pairs], dtype=np.bool_)
+        self._no_velocity = np.zeros((len(pairs), 3))
 
     def stack(self, state: MotionState, relaxed: bool = False, near: tuple[float, NearSet] | None = None) -> Stack:
         """Every constraint at the command ``state`` (:class:`Stack`).
@@ -380,6 +391,8 @@ class SafetyFilter:
         """
         cfg, lim, robot = self.config, self.limits, self.robot
         nearest, pairs = near if near is not None else self.collision.near_set(state.q, cfg.influence_m, True)
+        if self.collision.pairs is not self._pairs_seen:  # the obstacles were rebuilt (another count or radius)
+            self._pair_tables()
         # position_bounds, velocity_bounds, acceleration_bounds and jerk_bounds, compiled (see _kernels).
         lo, hi, lb, ub = kernels.joint_bounds(
             state.q, state.qd, state.qdd, self._upper_m, self._lower_m, lim.velocity, lim.acceleration, lim.jerk,
@@ -428,15 +441,11 @@ class SafetyFilter:
         fixed cost of three numpy passes every 2 ms. Returns all rows ``G, h`` and the labelled views per kind.
         """
         k = near.size
-        clearance = np.empty(k)
-        relative = np.zeros(k, dtype=np.bool_)
-        for kind, (start, stop) in near.bounds.items():
-            clearance[start:stop] = self._need[kind] + CLEARANCE_BUFFER_M
-            if kind == "self":
-                relative[start:stop] = True
-        velocity = np.zeros((k, 3))
+        clearance, relative = self._pair_row_clearance[near.index], self._pair_relative[near.index]
+        velocity = self._no_velocity[:k]
         start, stop = near.bounds.get("obstacle", (0, 0))
         if self.collision.obstacles_moving and stop > start:
+            velocity = np.zeros((k, 3))
             velocity[start:stop] = self.collision.obstacle_velocities[near.obstacle[start:stop]]
         p, robot = self._params[relaxed], self.robot
         G, h = kernels.distance_rows(
@@ -453,6 +462,8 @@ class SafetyFilter:
         return G, h, views
 
     def _intrusion(self, near: NearSet) -> str:
+        if not np.any(near.distance < self._pair_clearance[near.index]):
+            return ""
         for kind in KINDS:
             start, stop = near.bounds.get(kind, (0, 0))
             if start == stop:
