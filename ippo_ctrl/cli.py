@@ -115,10 +115,27 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from ippo_ctrl import demo
 
-    demo.run(scenes=args.scenes, seed=args.seed, out=args.out)
+    demo.run(
+        scenes=args.scenes,
+        seed=args.seed,
+        mode=args.mode,
+        moving=not args.no_moving,
+        speed_m_s=args.speed,
+        duration_s=args.duration,
+        out=args.out,
+        gif=args.gif,
+        progress=not args.no_progress,
+    )
     return 0
 
 
@@ -128,13 +145,27 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser(
         "demo",
-        help="run the main demo on seeded scenes of the paper's task, print a table, write JSON and a PNG",
-        description="Draw seeded scenes (target + three obstacles), report the start-pose geometry and the "
-        "observation time per scene, and draw the first scene.",
+        help="run the pretrained controller in closed loop in PyBullet among obstacles: table, JSON, PNG",
+        description="Run the shipped policy ur5e_reach_obstacles behind the Controller (policy + safety "
+        "filter + Ruckig) at 500 Hz against a simulated UR5e on seeded scenes of the paper's task (target + "
+        "three spheres), plus one scene where a sphere comes at the target; print per scene success within "
+        "2 / 50 mm, final error, clearance, step latency and contacts, and write demo.json, demo.png (and "
+        "demo.gif with --gif) to --out. About 3 s per scene on 2 cores.",
     )
-    demo.add_argument("--scenes", type=_positive_int, default=10, help="number of scenes (default 10)")
+    demo.add_argument("--scenes", type=_positive_int, default=5, help="static scenes (default 5)")
     demo.add_argument("--seed", type=int, default=0, help="seed of the first scene (default 0)")
+    demo.add_argument(
+        "--mode", choices=["hybrid", "policy"], default="hybrid",
+        help="hybrid (policy, then differential IK near the target; default) or policy (the policy alone)",
+    )  # fmt: skip
+    demo.add_argument("--no-moving", action="store_true", help="leave out the moving-obstacle scene")
+    demo.add_argument(
+        "--speed", type=_positive_float, default=0.3, help="speed of the moving obstacle [m/s] (default 0.3)"
+    )
+    demo.add_argument("--duration", type=_positive_float, default=5.0, help="episode length [s] (default 5)")
     demo.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder (default runs/demo)")
+    demo.add_argument("--gif", action="store_true", help="also write demo.gif of the last scene (TinyRenderer)")
+    demo.add_argument("--no-progress", action="store_true", help="no progress bar")
     demo.set_defaults(func=_cmd_demo)
 
     train = sub.add_parser(

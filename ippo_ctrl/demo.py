@@ -1,148 +1,227 @@
-"""``ippo-ctrl demo``: what the library can do today, on seeded scenes of the paper's task.
+"""``ippo-ctrl demo``: the pretrained controller reaching among obstacles in PyBullet, in closed loop.
 
-For now (before the controller lands) the demo exercises the robot model and the distance features: it
-draws scenes with three obstacles, reports the start-pose geometry of each (TCP error, the paper's ``d_obs``,
-clearance to the table) and the time one observation takes, prints a table, writes the numbers as JSON and
-draws the first scene in 3D as a PNG.
+The shipped policy ``ur5e_reach_obstacles`` behind the Controller (``"hybrid"`` by default: the policy leads,
+differential IK finishes the reach; ``"policy"``: the policy alone, still smoothed and filtered) runs at the
+2 ms control cycle against a simulated UR5e (:class:`ippo_ctrl.closed_loop.ClosedLoop`) on ``scenes`` seeded
+scenes of the paper's task (a target and three spheres, drawn as the gym env draws them for seeds ``seed``,
+``seed + 1``, ...) and, unless ``moving=False``, one more scene (the next seed) where a fourth sphere comes at
+the target from the side at ``speed_m_s`` and stops beside it (:func:`ippo_ctrl.closed_loop.approaching_obstacle`).
+
+It prints one row per scene (success within 2 mm / 50 mm, final error, smallest clearance from the controller
+and from PyBullet, step latency median / p99, contacts, statuses) and a summary line; writes ``demo.json``
+(the rows and settings) and ``demo.png`` (TCP paths seen from above and from the side with targets and
+obstacles, TCP error, clearance and joint speeds over time) into ``out``; with ``gif=True`` also ``demo.gif``
+of the last scene, from PyBullet's TinyRenderer (headless, ~25 ms a frame).
 """
 
 from __future__ import annotations
 
 import json
+import os
+import platform
 import time
-from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from ippo_ctrl.features import ERROR_INDEX, Features
-from ippo_ctrl.robot.collision import CollisionModel
-from ippo_ctrl.robot.model import RobotModel
-from ippo_ctrl.scene import START_Q, Scene, SceneSampler
+from ippo_ctrl.closed_loop import (
+    ClosedLoop,
+    ClosedLoopConfig,
+    EpisodeResult,
+    ObstacleMotion,
+    approaching_obstacle,
+    scene_for_seed,
+)
+from ippo_ctrl.controller import Controller, ControllerConfig
+from ippo_ctrl.scene import Scene
+
+POLICY = "ur5e_reach_obstacles"
+#: One GIF frame every this many control cycles (50 ms: 20 frames/s, real time).
+GIF_EVERY = 25
+#: Points per curve in demo.png (traces are thinned to about this many; the paths stay smooth).
+PLOT_POINTS = 500
 
 
-@dataclass(frozen=True)
-class SceneReport:
-    """Start-pose geometry of one scene."""
-
-    seed: int
-    target: list[float]
-    start_error_m: float
-    d_obs_m: list[float]
-    min_clearance_m: float
-    observation_us: float
-
-
-def _capsule_surface(a: np.ndarray, b: np.ndarray, radius: float, n: int = 12) -> tuple[np.ndarray, ...]:
-    """Mesh of a cylinder of ``radius`` around segment a-b, for plotting (the caps are left out)."""
-    axis = b - a
-    length = float(np.linalg.norm(axis))
-    z = axis / length if length > 0 else np.array([0.0, 0.0, 1.0])
-    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = np.cross(z, helper)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    theta = np.linspace(0, 2 * np.pi, n)
-    t = np.array([0.0, 1.0])
-    ring = radius * (np.outer(np.cos(theta), x) + np.outer(np.sin(theta), y))
-    pts = a[None, None, :] + t[:, None, None] * axis[None, None, :] + ring[None, :, :]
-    return pts[..., 0], pts[..., 1], pts[..., 2]
+def _table(results: list[EpisodeResult]) -> list[str]:
+    header = (
+        f"{'seed':>4}  {'scene':<7}  {'2 mm':>4}  {'50 mm':>5}  {'final err [mm]':>14}  {'min clear [mm]':>14}  "
+        f"{'sim clear [mm]':>14}  {'step med/p99 [us]':>17}  {'contacts':>8}  status"
+    )
+    lines = [header, "-" * len(header)]
+    for r in results:
+        sim_clear = min(r.sim_min_obstacle_clearance_m, r.sim_min_table_clearance_m)
+        sim_text = f"{1e3 * sim_clear:14.1f}" if np.isfinite(sim_clear) else f"{'> range':>14}"
+        latency = f"{r.latency_us['median']:.0f}/{r.latency_us['p99']:.0f}"
+        stops = "stopped" if r.stop_reason else ("limited" if r.statuses.get("limited") else "ok")
+        lines.append(
+            f"{r.seed:>4}  {'moving' if r.moving else 'static':<7}  {'yes' if r.success[2.0] else 'no':>4}  "
+            f"{'yes' if r.success[50.0] else 'no':>5}  {1e3 * r.final_error_m:14.2f}  "
+            f"{1e3 * r.min_clearance_m:14.1f}  {sim_text}  {latency:>17}  {r.contact_cycles:>8}  {stops}"
+        )
+    return lines
 
 
-def plot_scene(robot: RobotModel, scene: Scene, q: np.ndarray, path: Path, targets: np.ndarray) -> None:
-    """Draw the robot's capsules at ``q``, the obstacles and target of ``scene``, and sampled targets."""
+def _summary(results: list[EpisodeResult], mode: str) -> str:
+    n = len(results)
+    latency = np.concatenate([r.trace.latency_s for r in results]) * 1e6
+    within2 = sum(r.success[2.0] for r in results)
+    within50 = sum(r.success[50.0] for r in results)
+    contacts = sum(r.contact for r in results)
+    gap = max(r.max_tracking_gap_rad for r in results)
+    stopped = sum(bool(r.stop_reason) for r in results)
+    return (
+        f"{n} scenes ({mode} mode): {within2}/{n} within 2 mm, {within50}/{n} within 50 mm, "
+        f"{contacts} with contact, {stopped} stopped by the controller; Controller.step median "
+        f"{np.median(latency):.0f} us, p99 {np.percentile(latency, 99):.0f} us; largest tracking gap {gap:.1e} rad"
+    )
+
+
+def _circle(ax: Any, center: tuple[float, float], radius: float, **kwargs: Any) -> None:
+    import matplotlib.patches as patches
+
+    ax.add_patch(patches.Circle(center, radius, **kwargs))
+
+
+def plot(results: list[EpisodeResult], scenes: list[Scene], path: Path, speed_limit: np.ndarray) -> None:
+    """Top and side views of the TCP paths with targets and obstacles; error, clearance, joint speeds."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig = plt.figure(figsize=(11, 5))
-    ax = fig.add_subplot(1, 2, 1, projection="3d")
-    robot.forward(q)
-    import pinocchio as pin
-
-    pin.updateFramePlacements(robot.model, robot.data)
-    for cap in robot.capsules:
-        pose = robot.data.oMf[robot.model.getFrameId(cap.link)]
-        a = pose.act(np.asarray(cap.a, dtype=float))
-        b = pose.act(np.asarray(cap.b, dtype=float))
-        ax.plot_surface(*_capsule_surface(a, b, cap.radius), color="0.6", alpha=0.5, linewidth=0)
-    u, v = np.mgrid[0 : 2 * np.pi : 16j, 0 : np.pi : 8j]
-    for obs in scene.obstacles:
-        r = obs.radius
-        ax.plot_surface(
-            obs.center[0] + r * np.cos(u) * np.sin(v),
-            obs.center[1] + r * np.sin(u) * np.sin(v),
-            obs.center[2] + r * np.cos(v),
-            color="tab:blue",
-        )
-    ax.scatter(*scene.target, color="tab:red", s=60, marker="s", label="target")
-    tcp = robot.tcp_position(q)
-    ax.scatter(*tcp, color="k", s=30, label="TCP")
-    ax.set(xlabel="x [m]", ylabel="y [m]", zlabel="z [m]", xlim=(-0.8, 0.8), ylim=(-1.0, 0.6), zlim=(0, 1.0))
-    ax.set_title("start pose, obstacles (blue), target (red)")
-    ax.legend(loc="upper left")
-
-    ax2 = fig.add_subplot(1, 2, 2, projection="3d")
-    ax2.scatter(targets[:, 0], targets[:, 1], targets[:, 2], s=3, alpha=0.5)
-    ax2.set(xlabel="x [m]", ylabel="y [m]", zlabel="z [m]")
-    ax2.set_title(f"{len(targets)} sampled targets: quarter annulus 0.40-0.95 m")
+    fig, axes = plt.subplots(2, 3, figsize=(16, 9))
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    views = ((axes[0, 0], (0, 1), "top view", "x [m]", "y [m]"), (axes[0, 1], (1, 2), "side view", "y [m]", "z [m]"))
+    for k, (r, scene) in enumerate(zip(results, scenes, strict=True)):
+        color = colors[k % len(colors)]
+        tr = r.trace
+        every = max(1, tr.t_s.size // PLOT_POINTS)
+        label = f"{r.seed}{' (moving)' if r.moving else ''}"
+        for ax, (i, j), _, _, _ in views:
+            ax.plot(tr.tcp_m[::every, i], tr.tcp_m[::every, j], color=color, lw=1.5, label=label)
+            ax.plot(*scene.target[[i, j]], marker="*", ms=14, color=color, mec="k")
+            ax.plot(tr.tcp_m[0, i], tr.tcp_m[0, j], marker="o", ms=4, color=color)
+            for m, obs in enumerate(scene.obstacles):
+                moving = r.moving and m == len(scene.obstacles) - 1
+                if moving:
+                    path_ij = tr.obstacle_centers[:, m][:, [i, j]]
+                    ax.plot(path_ij[:, 0], path_ij[:, 1], ls=":", color=color)
+                    center = path_ij[-1]
+                else:
+                    center = obs.center[[i, j]]
+                _circle(ax, tuple(center), obs.radius, fc=color, alpha=0.35, ec="k", lw=0.8)
+        t = tr.t_s[::every]
+        axes[1, 0].semilogy(t, np.maximum(1e3 * tr.error_m[::every], 1e-4), color=color, label=label)
+        axes[1, 1].plot(t, 1e3 * np.minimum(tr.clearance_m[::every], 200.0), color=color, label=label)
+        sim = np.minimum(tr.sim_obstacle_clearance_m, tr.sim_table_clearance_m)[::every]
+        axes[1, 1].plot(t, 1e3 * np.where(np.isfinite(sim), sim, np.nan), color=color, ls="--", lw=0.8)
+        axes[1, 2].plot(t, np.abs(tr.qd[::every]).max(axis=1), color=color, label=label)
+    for ax, _, title, xlabel, ylabel in views:
+        ax.set(title=f"TCP paths, {title} (stars: targets, discs: obstacles)", xlabel=xlabel, ylabel=ylabel)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8, loc="best")
+    moving = [r for r in results if r.moving]
+    focus = moving[0] if moving else results[0]
+    ax = axes[0, 2]
+    every = max(1, focus.trace.t_s.size // PLOT_POINTS)
+    for j in range(focus.trace.qd.shape[1]):
+        ax.plot(focus.trace.t_s[::every], focus.trace.qd[::every, j], label=f"joint {j + 1}")
+    ax.axhline(float(speed_limit.min()), color="k", ls=":", lw=0.8)
+    ax.axhline(-float(speed_limit.min()), color="k", ls=":", lw=0.8)
+    ax.set(title=f"joint speeds, scene {focus.seed} [rad/s] (dotted: limit)", xlabel="t [s]", ylabel="qd [rad/s]")
+    ax.legend(fontsize=8, ncol=2)
+    ax.grid(alpha=0.3)
+    axes[1, 0].axhline(2.0, color="k", ls=":", lw=0.8)
+    axes[1, 0].axhline(50.0, color="k", ls=":", lw=0.8)
+    axes[1, 0].set(title="TCP error (dotted: 2 and 50 mm)", xlabel="t [s]", ylabel="error [mm]")
+    axes[1, 1].axhline(20.0, color="k", ls=":", lw=0.8)
+    axes[1, 1].set(
+        title="min clearance: controller (solid), PyBullet obstacle/table (dashed, < 100 mm)",
+        xlabel="t [s]",
+        ylabel="clearance [mm] (capped at 200)",
+    )
+    axes[1, 2].set(title="largest joint speed per scene", xlabel="t [s]", ylabel="max |qd| [rad/s]")
+    for ax in axes[1]:
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"ippo-ctrl demo: {POLICY}, {results[0].mode} mode, closed loop in PyBullet at 500 Hz")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
-def run(scenes: int = 10, seed: int = 0, out: Path = Path("runs/demo")) -> list[SceneReport]:
-    """Run the demo: print the table, write ``out/demo.json`` and ``out/demo.png``."""
-    robot = RobotModel.from_name("ur5e")
-    sampler = SceneSampler(robot, n_obstacles=3)
-    q0 = np.asarray(START_Q, dtype=float)
-    reports = []
-    first: Scene | None = None
-    for k in range(scenes):
-        scene = sampler.sample(np.random.default_rng(seed + k))
-        first = first or scene
-        collision = CollisionModel(robot, scene.obstacles)
-        features = Features(robot, collision)
-        obs = features(q0, scene.target)
-        calls = 2000
-        start = time.perf_counter()
-        for _ in range(calls):
-            features(q0, scene.target)
-        elapsed_us = (time.perf_counter() - start) / calls * 1e6
-        reports.append(
-            SceneReport(
-                seed=seed + k,
-                target=[round(float(v), 4) for v in scene.target],
-                start_error_m=float(obs[ERROR_INDEX]),
-                d_obs_m=[float(v) for v in obs[-3:]],
-                min_clearance_m=collision.min_distance(q0),
-                observation_us=elapsed_us,
-            )
-        )
+def write_gif(frames: tuple[np.ndarray, ...], path: Path, frame_s: float) -> None:
+    """An animated GIF of ``frames`` (RGB uint8), ``frame_s`` [s] each, looping."""
+    from PIL import Image
 
-    header = (
-        f"{'seed':>4}  {'target [m]':>24}  {'error [m]':>9}  {'d_obs at start [m]':>24}  "
-        f"{'min clear [m]':>13}  {'obs [us]':>8}"
-    )
-    print(header)
-    print("-" * len(header))
-    for r in reports:
-        target = "(" + ", ".join(f"{v:+.3f}" for v in r.target) + ")"
-        d_obs = " ".join(f"{v:7.3f}" for v in r.d_obs_m)
-        print(
-            f"{r.seed:>4}  {target:>24}  {r.start_error_m:9.3f}  {d_obs:>24}  {r.min_clearance_m:13.3f}  "
-            f"{r.observation_us:8.1f}"
-        )
-    median_us = float(np.median([r.observation_us for r in reports]))
-    print(f"\n{len(reports)} scenes; one 19-value observation takes {median_us:.1f} us (median)")
+    images = [Image.fromarray(f) for f in frames]
+    images[0].save(path, save_all=True, append_images=images[1:], duration=round(1000 * frame_s), loop=0)
 
+
+def run(
+    scenes: int = 5,
+    seed: int = 0,
+    mode: str = "hybrid",
+    moving: bool = True,
+    speed_m_s: float = 0.3,
+    duration_s: float = 5.0,
+    out: Path = Path("runs/demo"),
+    gif: bool = False,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run the demo (see the module docstring); returns what ``demo.json`` holds."""
+    from tqdm import tqdm
+
+    controller = Controller.from_pretrained(POLICY, config=ControllerConfig(mode=mode))
+    robot = controller.robot
+    jobs: list[tuple[int, Scene, ObstacleMotion | None]] = [
+        (seed + k, scene_for_seed(seed + k, robot), None) for k in range(scenes)
+    ]
+    if moving:
+        scene, motion = approaching_obstacle(scene_for_seed(seed + scenes, robot), robot, speed_m_s=speed_m_s)
+        jobs.append((seed + scenes, scene, motion))
+    results: list[EpisodeResult] = []
+    started = time.perf_counter()
+    with ClosedLoop(controller, ClosedLoopConfig(duration_s=duration_s)) as loop:
+        for k, (s, scene, motion) in enumerate(tqdm(jobs, desc=f"demo ({mode})", unit="scene", disable=not progress)):
+            frames_every = GIF_EVERY if gif and k == len(jobs) - 1 else 0
+            results.append(loop.run(scene, motion, seed=s, frames_every=frames_every))
+    wall_s = time.perf_counter() - started
+
+    for line in _table(results):
+        print(line)
+    summary = _summary(results, mode)
+    print(f"\n{summary}")
+    report = {
+        "policy": POLICY,
+        "mode": mode,
+        "duration_s": duration_s,
+        "moving_obstacle_speed_m_s": speed_m_s if moving else None,
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
+        },
+        "wall_s": wall_s,
+        "first_step_ms_before_warm_up": 1e3 * loop.first_step_s,
+        "summary": summary,
+        "scenes": [
+            {
+                **r.to_dict(),
+                "target": scene.target.tolist(),
+                "obstacles": [{"center": o.center.tolist(), "radius": o.radius} for o in scene.obstacles],
+            }
+            for r, (_, scene, _) in zip(results, jobs, strict=True)
+        ],
+    }
     out.mkdir(parents=True, exist_ok=True)
-    (out / "demo.json").write_text(json.dumps([r.__dict__ for r in reports], indent=2) + "\n")
-    rng = np.random.default_rng(seed)
-    targets = np.array([sampler.workspace.sample(rng) for _ in range(1500)])
-    if first is not None:
-        plot_scene(robot, first, q0, out / "demo.png", targets)
-        print(f"wrote {out / 'demo.json'} and {out / 'demo.png'}")
-    return reports
+    (out / "demo.json").write_text(json.dumps(report, indent=2) + "\n")
+    plot(results, [scene for _, scene, _ in jobs], out / "demo.png", robot.limits.velocity)
+    written = [out / "demo.json", out / "demo.png"]
+    if gif and results[-1].frames:
+        write_gif(results[-1].frames, out / "demo.gif", GIF_EVERY * controller.dt_s)
+        written.append(out / "demo.gif")
+    print("wrote " + ", ".join(str(p) for p in written))
+    return report

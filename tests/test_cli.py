@@ -13,21 +13,34 @@ from ippo_ctrl.cli import main
 
 
 def test_demo_writes_table_json_and_figure(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["demo", "--scenes", "3", "--seed", "5", "--out", str(tmp_path)]) == 0
+    """One static scene and the moving-obstacle scene, hybrid mode, in closed loop in PyBullet."""
+    args = ["demo", "--scenes", "1", "--seed", "1002", "--duration", "2.5", "--out", str(tmp_path)]
+    assert main([*args, "--gif", "--no-progress"]) == 0
     printed = capsys.readouterr().out
-    assert "d_obs at start [m]" in printed and "3 scenes" in printed
-    rows = json.loads((tmp_path / "demo.json").read_text())
-    assert [r["seed"] for r in rows] == [5, 6, 7]
+    assert "final err [mm]" in printed and "step med/p99 [us]" in printed
+    assert "2 scenes (hybrid mode): " in printed and "0 with contact" in printed
+    report = json.loads((tmp_path / "demo.json").read_text())
+    assert report["mode"] == "hybrid" and report["policy"] == "ur5e_reach_obstacles"
+    rows = report["scenes"]
+    assert [r["seed"] for r in rows] == [1002, 1003]
+    assert [r["moving_obstacle"] for r in rows] == [False, True]
+    assert len(rows[0]["obstacles"]) == 3 and len(rows[1]["obstacles"]) == 4
+    static = rows[0]
+    assert static["success"] == {"2mm": True, "50mm": True} and static["final_error_mm"] < 2.0
     for r in rows:
-        assert len(r["d_obs_m"]) == 3 and min(r["d_obs_m"]) >= 0.02  # the sampler keeps the start pose clear
-        assert r["start_error_m"] > 0
+        assert not r["contact"] and r["tracking_ok"] and r["max_tracking_gap_rad"] < 1e-3
+        assert r["min_clearance_mm"] >= 10.0 - 1e-3  # the table's clearance; obstacles keep 20 mm
+        assert 0 < r["latency_us"]["median"] <= r["latency_us"]["p99"] <= r["latency_us"]["max"]
+        assert sum(r["statuses"].values()) == 1250  # 2.5 s of 2 ms cycles
+        assert 0 < r["max_joint_speed_rad_s"] <= 3.15
     png = (tmp_path / "demo.png").read_bytes()
-    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 50_000
+    assert (tmp_path / "demo.gif").read_bytes()[:6] == b"GIF89a"
 
 
 def test_help_and_bad_arguments() -> None:
     ok = subprocess.run([sys.executable, "-m", "ippo_ctrl.cli", "demo", "--help"], capture_output=True, text=True)
-    assert ok.returncode == 0 and "--scenes" in ok.stdout
+    assert ok.returncode == 0 and "--scenes" in ok.stdout and "--mode" in ok.stdout and "--gif" in ok.stdout
     bad = subprocess.run(
         [sys.executable, "-m", "ippo_ctrl.cli", "demo", "--scenes", "0"], capture_output=True, text=True
     )

@@ -98,6 +98,41 @@ def test_velocity_limit_holds(robot: RobotModel, sim: PyBulletSim) -> None:
         assert np.all(np.abs(qd) <= robot.limits.velocity + 1e-6)
 
 
+def test_clearances_agree_with_coal(robot: RobotModel, sim: PyBulletSim) -> None:
+    """PyBullet's closest points robot-obstacle and robot-table: Coal's distances, at most 1 mm less (margin)."""
+    obstacles = [Sphere(np.array([0.3, -0.45, 0.25]), 0.05), Sphere(np.array([-0.2, -0.5, 0.4]), 0.03)]
+    collision = CollisionModel(robot, obstacles, self_collision=False)
+    sim.set_obstacles(obstacles)
+    rng = np.random.default_rng(2)
+    for _ in range(40):
+        q = np.array(START_Q) + rng.uniform(-1.5, 1.5, size=6)
+        sim.reset_joints(q)
+        got = sim.clearances(max_distance_m=2.0)
+        d = collision.all_distances(q)
+        for i in range(2):
+            coal_d = min(x for x, pair in zip(d.distance, d.pairs, strict=True) if pair.obstacle == i)
+            assert coal_d - 1e-3 - 1e-6 <= got.obstacles[i] <= coal_d + 1e-6
+        coal_table = min(x for x, pair in zip(d.distance, d.pairs, strict=True) if pair.kind == "table")
+        assert coal_table - 1e-3 - 1e-6 <= got.table <= coal_table + 1e-6
+        assert got.obstacle == min(got.obstacles)
+    far = sim.clearances(max_distance_m=1e-3)  # nothing that close: PyBullet reports no point
+    assert far.table == np.inf and far.obstacle == np.inf
+    sim.set_obstacles([])
+
+
+def test_velocity_target_leads_the_position_target(robot: RobotModel) -> None:
+    """With gains 1 a joint lands on the set-point; a target velocity makes it overshoot by qd_target * dt
+    (2 ms steps, as in the closed loop; the wrist joints, whose effort limits allow the jump)."""
+    q0 = np.array(START_Q)
+    step, wrist = 0.002, slice(3, 6)
+    with PyBulletSim(robot, config=SimConfig(time_step_s=0.002)) as fast:
+        for qd_target, lead in ((None, 0.0), (np.full(6, 0.5), 0.5 * 0.002)):
+            fast.reset_joints(q0)
+            fast.set_joint_targets(q0 + step, qd_target)
+            fast.step()
+            np.testing.assert_allclose(fast.joint_positions()[wrist], q0[wrist] + step + lead, atol=2e-5)
+
+
 def test_render_is_an_image(sim: PyBulletSim) -> None:
     sim.reset_joints(np.array(START_Q))
     sim.set_target([0.3, -0.5, 0.3])

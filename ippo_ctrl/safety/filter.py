@@ -43,10 +43,11 @@ SOLVER_OPTIONS: dict[str, dict[str, object]] = {
     "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polish": True, "max_iter": 10000},
     "proxqp": {"eps_abs": 1e-10},
 }
-#: A solution may exceed a row of ``G x <= h`` by this much [same units as h] before it counts as failed:
-#: just above daqp's primal tolerance (1e-6). On a distance row that is 1e-6 m/s, 2 nm over a 2 ms cycle, well
-#: inside :data:`CLEARANCE_BUFFER_M`.
-FEASIBILITY_TOL = 2e-6
+#: A solution may exceed a row of ``G x <= h`` by this much [same units as h] before it counts as failed.
+#: daqp's answers on our rows (some 40x scaled lead rows, some with near-zero gradients) miss by up to ~1e-5;
+#: on a distance row 1e-4 m/s is 0.2 um over a 2 ms cycle, a hundredth of :data:`CLEARANCE_BUFFER_M`, and the
+#: final guard still checks every clearance exactly.
+FEASIBILITY_TOL = 1e-4
 #: The distance rows keep this much [m] beyond each clearance. They are first order in ``dt``; over one 2 ms
 #: cycle the distance's curvature costs up to a few micrometres, which would otherwise take a pair a hair
 #: inside its clearance and make the controller's final guard (exact, at the clearance) stop the arm.

@@ -4,6 +4,6 @@ Importing this package imports pybullet. Nothing outside ``ippo_ctrl/sim/`` (and
 it) may import it, so the controller and the safety layer run where no simulator is installed.
 """
 
-from ippo_ctrl.sim.pybullet_sim import Contacts, PyBulletSim, SimConfig, SimError
+from ippo_ctrl.sim.pybullet_sim import Clearances, Contacts, PyBulletSim, SimConfig, SimError
 
-__all__ = ["Contacts", "PyBulletSim", "SimConfig", "SimError"]
+__all__ = ["Clearances", "Contacts", "PyBulletSim", "SimConfig", "SimError"]

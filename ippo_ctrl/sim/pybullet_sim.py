@@ -25,6 +25,7 @@ one step, so the joints follow the line unless an effort or velocity limit or a 
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import sys
 from collections.abc import Iterator, Sequence
@@ -95,6 +96,25 @@ class SimConfig:
             )
         if not self.table_height > 0.0:
             raise ConfigurationError(f"SimConfig.table_height must be > 0. Got: {self.table_height!r}")
+
+
+class Clearances(NamedTuple):
+    """Closest distances between the robot and the world, from PyBullet's own geometry
+    (:meth:`PyBulletSim.clearances`); a check independent of Coal.
+
+    Attributes:
+        obstacles: Smallest surface distance [m] between the robot and each obstacle, in obstacle order;
+            ``inf`` when farther than the query's ``max_distance_m``, negative when they overlap.
+        table: Smallest surface distance [m] between the links checked against the table and its top.
+    """
+
+    obstacles: tuple[float, ...] = ()
+    table: float = math.inf
+
+    @property
+    def obstacle(self) -> float:
+        """The smallest of :attr:`obstacles` [m] (``inf`` without obstacles or none in range)."""
+        return min(self.obstacles, default=math.inf)
 
 
 class Contacts(NamedTuple):
@@ -245,9 +265,9 @@ class PyBulletSim:
         self.target_marker: int = p.createMultiBody(0.0, -1, target_visual, [0.0, 0.0, -1.0], physicsClientId=cid)
 
         # Collision filters: the pairs Coal checks, no others.
-        for name in TABLE_EXEMPT_LINKS:
-            if name in self.link_index:
-                p.setCollisionFilterPair(body, self.table, self.link_index[name], -1, 0, physicsClientId=cid)
+        self._table_exempt = frozenset(self.link_index[name] for name in TABLE_EXEMPT_LINKS if name in self.link_index)
+        for link in self._table_exempt:
+            p.setCollisionFilterPair(body, self.table, link, -1, 0, physicsClientId=cid)
         for link in self.link_index.values():
             p.setCollisionFilterPair(body, self.plane, link, -1, 0, physicsClientId=cid)
         near, far = SELF_COLLISION_GROUPS
@@ -309,16 +329,33 @@ class PyBulletSim:
         )  # fmt: skip
         self.set_joint_targets(q_arr)
 
-    def set_joint_targets(self, q_target: object) -> None:
-        """Command position set-points [rad]; the motors chase them during the following physics steps."""
-        q_arr = self.robot.check_q(q_target, "q_target")
-        self._command(q_arr.tolist())
+    def set_joint_targets(self, q_target: object, qd_target: object | None = None) -> None:
+        """Command position set-points [rad]; the motors chase them during the following physics steps.
 
-    def _command(self, targets: list[float]) -> None:
-        p.setJointMotorControlArray(
-            self.body, self._joint_list, p.POSITION_CONTROL, targetPositions=targets, forces=self._forces,
-            positionGains=self._kp, velocityGains=self._kd, physicsClientId=self.client,
-        )  # fmt: skip
+        ``qd_target`` [rad/s] (default: none) is PyBullet's ``targetVelocity``: each motor then asks for
+        ``kp (q_target - q) / dt + kd (qd_target - qd)`` on top of the velocity it has, so with the default
+        gains of 1 a joint ends a step ``qd_target * dt`` *past* ``q_target`` (measured: a 1.5e-3 rad lead at
+        0.8 rad/s and 2 ms steps, against 1e-6 rad without it). Without ``qd_target`` the motor asks for the
+        velocity that lands on ``q_target`` in one step.
+        """
+        q_arr = self.robot.check_q(q_target, "q_target")
+        if qd_target is None:
+            self._command(q_arr.tolist())
+        else:
+            self._command(q_arr.tolist(), self.robot.check_q(qd_target, "qd_target").tolist())
+
+    def _command(self, targets: list[float], velocities: list[float] | None = None) -> None:
+        if velocities is None:
+            p.setJointMotorControlArray(
+                self.body, self._joint_list, p.POSITION_CONTROL, targetPositions=targets, forces=self._forces,
+                positionGains=self._kp, velocityGains=self._kd, physicsClientId=self.client,
+            )  # fmt: skip
+        else:
+            p.setJointMotorControlArray(
+                self.body, self._joint_list, p.POSITION_CONTROL, targetPositions=targets,
+                targetVelocities=velocities, forces=self._forces, positionGains=self._kp, velocityGains=self._kd,
+                physicsClientId=self.client,
+            )  # fmt: skip
 
     def step(self, n: int = 1) -> None:
         """Advance the physics by ``n`` steps of ``config.time_step_s``."""
@@ -392,6 +429,22 @@ class PyBulletSim:
             elif other in self._obstacle_index:
                 obstacles.add(self._obstacle_index[other])
         return Contacts(tuple(sorted(obstacles)), table, self_collision)
+
+    def clearances(self, max_distance_m: float = 0.1) -> Clearances:
+        """Closest distances [m] robot-obstacle (every link) and robot-table (the links Coal checks against
+        it), by PyBullet's ``getClosestPoints`` at the current state; pairs farther than ``max_distance_m``
+        [m] are not searched (PyBullet's cost grows with it: ~30 us for three obstacles at 0.05 m)."""
+        if not (math.isfinite(max_distance_m) and max_distance_m > 0.0):
+            raise ConfigurationError(f"max_distance_m must be a finite number > 0. Got: {max_distance_m!r}")
+        cid, body = self.client, self.body
+        obstacles = []
+        for other in self._obstacle_bodies:
+            points = p.getClosestPoints(body, other, max_distance_m, physicsClientId=cid)
+            obstacles.append(min((pt[8] for pt in points), default=math.inf))
+        points = p.getClosestPoints(body, self.table, max_distance_m, physicsClientId=cid)
+        # getClosestPoints ignores the collision filters: leave out the links that stand on the table.
+        table = min((pt[8] for pt in points if pt[3] not in self._table_exempt), default=math.inf)
+        return Clearances(tuple(obstacles), table)
 
     # -- images -----------------------------------------------------------------------------------------------
 
