@@ -372,6 +372,7 @@ class ClosedLoop:
         self._tcp_id = robot.model.getFrameId(robot.tcp_frame)
         #: Time of the controller's first ``step`` in the warm-up [s] (``nan`` before it ran, or without one).
         self.first_step_s = math.nan
+        self.warm_up_s = math.nan  # Controller.warm_up before the first episode [s]
         self._warm = config.warm_up_cycles == 0
 
     @property
@@ -380,8 +381,9 @@ class ClosedLoop:
         return max(1, round(self.config.duration_s / self.dt_s))
 
     def _warm_up(self, scene: Scene, q_start: np.ndarray) -> None:
-        """Step the controller ``warm_up_cycles`` cycles on ``scene`` with an ideal robot, then reset it."""
+        """:meth:`Controller.warm_up`, then ``warm_up_cycles`` cycles on ``scene`` with an ideal robot, then reset."""
         ctrl = self.controller
+        self.warm_up_s = ctrl.warm_up()
         ctrl.reset()
         ctrl.set_target(scene.target)
         ctrl.set_obstacles(scene.obstacles)

@@ -27,6 +27,7 @@ position-streaming interface (``servoj``) expects.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -41,6 +42,7 @@ from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import JointLimits, RobotModel
 from ippo_ctrl.safety import MotionState, SafetyConfig, SafetyFilter
 from ippo_ctrl.safety._kernels import within_limits
+from ippo_ctrl.scene import START_Q
 from ippo_ctrl.shapes import Sphere
 from ippo_ctrl.smoothing import Smoother
 
@@ -273,6 +275,28 @@ class Controller:
         self._scene_issue = self._scene_problem()
 
     # -- run state --------------------------------------------------------------------------------------------
+
+    def warm_up(self) -> float:
+        """Compile (or load from numba's disk cache) every kernel the cycle uses, before a real-time loop starts.
+
+        The first use of the safety filter's compiled kernels takes seconds on a fresh install (about 0.3 s
+        once cached), far over a 2 ms cycle. This runs the filter, its fallback, the brake and the final
+        guard's checks on a throwaway obstacle next to the start pose; the controller's own state, target
+        and obstacles are untouched. Returns the time it took [s].
+        """
+        start = time.perf_counter()
+        robot = self.robot
+        q = np.clip(np.array(START_Q, dtype=float), self.limits.lower, self.limits.upper)
+        tcp = robot.tcp_position(q)
+        scratch = CollisionModel(robot, [Sphere(tcp + np.array([0.0, 0.0, 0.06]), 0.02, np.array([0.0, 0.0, -0.3]))])
+        safety = SafetyFilter(robot, scratch, self.limits, self.config.safety)
+        moving = MotionState(q, np.full(robot.nq, 0.05), np.full(robot.nq, 0.5))
+        safety.filter(moving, np.full(robot.nq, 3.0))  # binds: QP, and the soft-lead fallback if infeasible
+        safety.stack(moving, relaxed=True)
+        safety.brake(moving, np.zeros(robot.nq))
+        self._guard(moving, moving, check_clearance=True)
+        self.collision.min_distance(q)
+        return time.perf_counter() - start
 
     def reset(self) -> None:
         """Forget the last command: the next :meth:`step` starts from the state it is given."""

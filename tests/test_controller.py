@@ -10,6 +10,7 @@ import pytest
 import ippo_ctrl
 from ippo_ctrl.controller import Controller, ControllerConfig, JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError, UnknownNameError
+from ippo_ctrl.rl.policy import Policy
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.safety import MotionState, SafetyConfig
 from ippo_ctrl.scene import START_Q
@@ -210,3 +211,23 @@ def test_hybrid_mode_reaches_the_target_to_sub_millimetre(tmp_path: Path, offset
         q, qd = q + cmd.qd * 0.002, cmd.qd
     error = float(np.linalg.norm(ROBOT.tcp_position(q) - target))
     assert error < 1e-3, error
+
+
+def test_warm_up_leaves_the_controller_as_it_was(tmp_path: Path) -> None:
+    """warm_up compiles the kernels on a scratch scene: the same cycles follow with or without it."""
+    policy = Policy.load(Policy.random(19, (16, 16), seed=3).save(tmp_path / "p"))
+    runs = []
+    for warm in (False, True):
+        c = Controller(policy, RobotModel.from_name("ur5e"))
+        c.set_target(ROBOT.tcp_position(np.array(START_Q)) + np.array([0.1, 0.0, 0.0]))
+        c.set_obstacles([Sphere(ROBOT.tcp_position(np.array(START_Q)) + np.array([0.05, 0.1, 0.0]), 0.03)])
+        if warm:
+            assert c.warm_up() >= 0.0
+            assert len(c.collision.obstacles) == 1 and c.stop_reason == ""
+        q, qd, out = np.array(START_Q), np.zeros(6), []
+        for k in range(60):
+            cmd = c.step(RobotState(q, qd, k * 0.002))
+            q, qd = cmd.q, cmd.qd
+            out.append(cmd.q)
+        runs.append(np.array(out))
+    np.testing.assert_array_equal(runs[0], runs[1])
