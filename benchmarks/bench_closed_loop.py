@@ -33,7 +33,6 @@ import json
 import os
 import platform
 import shlex
-import subprocess
 import sys
 import time
 from collections import Counter
@@ -41,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _report import code_state  # benchmarks/_report.py (this script's folder is on sys.path)
 from tqdm import tqdm
 
 from ippo_ctrl.closed_loop import ClosedLoop, ClosedLoopConfig, EpisodeResult, first_success, scene_for_seed
@@ -64,20 +64,6 @@ def _machine() -> dict[str, Any]:
         "cpus": os.cpu_count(),
         "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
     }
-
-
-def _code_state() -> dict[str, Any]:
-    """The commit and the files changed on top of it (the controller and safety code may be work in progress)."""
-    root = Path(__file__).resolve().parents[1]
-
-    def git(*words: str) -> str:
-        try:
-            done = subprocess.run(["git", *words], cwd=root, capture_output=True, text=True, timeout=10)
-        except (OSError, subprocess.SubprocessError):
-            return ""
-        return done.stdout.strip() if done.returncode == 0 else ""
-
-    return {"commit": git("rev-parse", "HEAD"), "changed_files": git("status", "--porcelain").splitlines()}
 
 
 def _reason_kind(reason: str) -> str:
@@ -207,7 +193,7 @@ class Report:
             "command": command,
             "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "machine": _machine(),
-            "code": _code_state(),
+            "code": code_state(),
             "policy": POLICY,
             "seeds": [EVAL_SEED_BASE, EVAL_SEED_BASE + args.scenes - 1],
             "config": {

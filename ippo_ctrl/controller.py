@@ -306,6 +306,15 @@ class Controller:
         self._stop_reason = ""
         self._task_leads = False  # hybrid mode: whether the task term has the lead
 
+    def request_stop(self, reason: str) -> None:
+        """Start a controlled stop from the next :meth:`step` (an operator, a watchdog, a loop that saw a fault).
+
+        The arm brakes jerk-limited to rest exactly as for the controller's own stops (status ``"stopping"``,
+        then ``"stopped"``) with ``reason`` in ``diagnostics.reason``; a stop already under way keeps its reason.
+        """
+        if not self._stop_reason:
+            self._stop_reason = str(reason) or "stop requested"
+
     def resume(self) -> None:
         """Leave a completed stop (status ``"stopped"``); the next cycle checks everything again."""
         if self._stop_reason and self._cmd is not None and not np.any(self._cmd.qd) and not np.any(self._cmd.qdd):

@@ -231,3 +231,23 @@ def test_warm_up_leaves_the_controller_as_it_was(tmp_path: Path) -> None:
             out.append(cmd.q)
         runs.append(np.array(out))
     np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_request_stop_brakes_to_rest_with_the_reason(scripted: ScriptedPolicy) -> None:
+    c = Controller(scripted, RobotModel.from_name("ur5e"))
+    c.set_target(ROBOT.tcp_position(np.array(START_Q)) + np.array([0.2, 0.0, 0.0]))
+    scripted.next_action = np.full(6, 1.0)
+    q, qd = np.array(START_Q), np.zeros(6)
+    for k in range(100):  # moving
+        cmd = c.step(RobotState(q, qd, k * 0.002))
+        q, qd = cmd.q, cmd.qd
+    assert np.max(np.abs(qd)) > 0.1
+    c.request_stop("operator pressed stop")
+    statuses = []
+    for k in range(100, 600):
+        cmd = c.step(RobotState(q, qd, k * 0.002))
+        q, qd = cmd.q, cmd.qd
+        statuses.append(cmd.status)
+        assert cmd.diagnostics.reason == "operator pressed stop"
+    assert statuses[0] == "stopping" and statuses[-1] == "stopped"
+    assert not np.any(qd)

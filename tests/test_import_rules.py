@@ -26,6 +26,19 @@ DEPLOYABLE = (
     "ippo_ctrl.safety",
     "ippo_ctrl.smoothing",
     "ippo_ctrl.controller",
+    "ippo_ctrl.hardware",  # PyBulletBackend imports the simulator only when it connects
+)
+
+#: What must run without the hardware layer: it imports the controller, never the other way round.
+BELOW_HARDWARE = (
+    "ippo_ctrl",
+    "ippo_ctrl.robot",
+    "ippo_ctrl.features",
+    "ippo_ctrl.shapes",
+    "ippo_ctrl.safety",
+    "ippo_ctrl.smoothing",
+    "ippo_ctrl.controller",
+    "ippo_ctrl.rl.policy",
 )
 
 
@@ -39,6 +52,21 @@ def test_deployable_modules_import_without_a_simulator() -> None:
             "assert not bad, bad\n"
             "print('ok')\n"
         )
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "ok"
+
+
+def test_controller_and_safety_never_import_the_hardware_layer() -> None:
+    block = BLOCK.replace(
+        "('ippo_ctrl.sim', 'ippo_ctrl.envs')\n", "('ippo_ctrl.sim', 'ippo_ctrl.envs', 'ippo_ctrl.hardware')\n"
+    )
+    assert block != BLOCK
+    code = (
+        block
+        + "".join(f"import {m}\n" for m in BELOW_HARDWARE)
+        + "bad = [m for m in sys.modules if m.startswith('ippo_ctrl.hardware')]\nassert not bad, bad\nprint('ok')\n"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert result.returncode == 0, result.stderr

@@ -1,0 +1,248 @@
+"""The 500 Hz ControlLoop in real time on MockBackend with the full controller: deadlines, jitter, latency.
+
+Setup: ``Controller.from_pretrained("ur5e_reach_obstacles", ControllerConfig(mode="hybrid"))`` (the shipped
+obstacle policy, three obstacles, the safety filter and Ruckig every cycle) in
+``ControlLoop(controller, MockBackend(...), rate_hz=500)`` with :class:`~ippo_ctrl.hardware.RealClock` (absolute
+deadlines on ``time.perf_counter``, sleep then spin the last ``--spin-us``). The scene is
+``scene_for_seed(--seed)`` from the start pose; whenever the measured TCP comes within 2 mm of the target
+(or ``--target-timeout`` seconds pass) the next target is set: drawn from the paper's workspace with a rng
+seeded by ``--seed``, at least 0.1 m from every obstacle surface (the obstacles stay), so the controller keeps
+working (policy far from the target, the task term near it, the filter around the obstacles) for the whole run.
+The mock arm: first-order tracking (2 ms), one cycle of latency each way, noise, 0.1 % dropped packets.
+
+Before the timed run the same controller reaches the first target once on the simulated clock (not timed):
+the first calls compile the safety filter's kernels and warm lazy paths (seconds, not a cycle's latency); the
+real-time loop then calls ``Controller.warm_up()`` itself before its first cycle (``LoopConfig.warm_up``).
+With ``--gc freeze`` (default) the garbage collector's existing objects are frozen after the warm-up
+(``gc.freeze()``), so a collection during the run only walks what the run allocated; ``--gc default`` leaves
+it alone, ``--gc off`` disables it for the run.
+
+Reported (``benchmarks/results/loop.json``): missed deadlines (a command sent after its cycle's end) and
+skipped periods, cycle jitter (wake-up lateness against the absolute deadline) p50/p99/max, cycle time
+(read + step + send), ``Controller.step`` latency, the slowest cycles, targets reached, the machine and its
+load average before and after. The targets: <= 0.5 % missed deadlines, jitter p99 <= 0.5 ms. The machine is
+shared: compare only numbers measured in one run.
+
+    python benchmarks/bench_loop.py                 # 60 s
+    python benchmarks/bench_loop.py --duration 10   # a check
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from _report import code_state  # benchmarks/_report.py (this script's folder is on sys.path)
+
+from ippo_ctrl.closed_loop import scene_for_seed
+from ippo_ctrl.controller import Controller, ControllerConfig
+from ippo_ctrl.hardware import ControlLoop, LoopConfig, LoopCycle, MockBackend, MockConfig, RealClock, SimulatedClock
+from ippo_ctrl.robot.model import RobotModel
+from ippo_ctrl.scene import START_Q, Workspace
+
+RESULTS = Path(__file__).resolve().parent / "results"
+POLICY = "ur5e_reach_obstacles"
+TARGETS = {"missed_deadlines_percent_max": 0.5, "jitter_p99_us_max": 500.0}
+MOCK = MockConfig(
+    time_constant_s=0.002,
+    command_delay_cycles=1,
+    state_delay_cycles=1,
+    noise_rad=1e-5,
+    noise_rad_s=1e-3,
+    drop_probability=0.001,
+    seed=0,
+    record=False,
+)
+REACHED_M = 2e-3
+TARGET_CLEARANCE_M = 0.1
+
+
+def _machine() -> dict[str, Any]:
+    cpu = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "cpu": cpu,
+        "cpus": os.cpu_count(),
+        "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
+    }
+
+
+def target_sequence(seed: int, obstacles: tuple, count: int = 1000) -> list[np.ndarray]:
+    """Workspace targets drawn with ``default_rng(seed)``, each >= ``TARGET_CLEARANCE_M`` from every obstacle."""
+    rng, workspace, out = np.random.default_rng(seed), Workspace(), []
+    while len(out) < count:
+        t = workspace.sample(rng)
+        if all(np.linalg.norm(t - o.center) - o.radius >= TARGET_CLEARANCE_M for o in obstacles):
+            out.append(t)
+    return out
+
+
+class Retargeter:
+    """The ``until`` callback: a new target whenever the measured TCP is within 2 mm (or after a timeout)."""
+
+    def __init__(self, controller: Controller, targets: list[np.ndarray], timeout_s: float) -> None:
+        self.controller = controller
+        # Forward kinematics on a model of its own: the controller's Data stays untouched.
+        self.robot = RobotModel.from_name(str(controller.policy.env_kwargs.get("robot", "ur5e")))
+        self.targets = targets
+        self.timeout_cycles = round(timeout_s * controller.config.control_rate_hz)
+        self.index = 0
+        self.since = 0
+        self.reached = 0
+        self.timeouts = 0
+        self.reach_cycles: list[int] = []
+
+    def __call__(self, cycle: LoopCycle) -> bool:
+        self.since += 1
+        target = self.targets[self.index % len(self.targets)]
+        if cycle.index % 5 == 0:
+            error = float(np.linalg.norm(self.robot.tcp_position(cycle.state.q) - target))
+            if error < REACHED_M or self.since >= self.timeout_cycles:
+                if error < REACHED_M:
+                    self.reached += 1
+                    self.reach_cycles.append(self.since)
+                else:
+                    self.timeouts += 1
+                self.index += 1
+                self.since = 0
+                self.controller.set_target(self.targets[self.index % len(self.targets)])
+        return False
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--duration", type=float, default=60.0, help="timed run [s] (default 60)")
+    parser.add_argument("--seed", type=int, default=1001, help="scene seed (below 2**31: not an evaluation seed)")
+    parser.add_argument("--spin-us", type=float, default=300.0, help="spin this long before each deadline [us]")
+    parser.add_argument("--gc", choices=("freeze", "default", "off"), default="freeze", help="garbage collector")
+    parser.add_argument("--target-timeout", type=float, default=8.0, help="next target after this long [s]")
+    parser.add_argument("--out", type=Path, default=RESULTS / "loop.json")
+    args = parser.parse_args(argv)
+
+    started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    machine = _machine()
+    controller = Controller.from_pretrained(POLICY, config=ControllerConfig(mode="hybrid"))
+    scene = scene_for_seed(args.seed, controller.robot)
+    targets = [scene.target, *target_sequence(args.seed, scene.obstacles)]
+    controller.set_obstacles(scene.obstacles)
+
+    # Warm-up: one reach of the first target on the simulated clock (compiles kernels; not timed).
+    controller.set_target(targets[0])
+    warm_started = time.perf_counter()
+    with MockBackend(START_Q, MOCK) as backend:
+        warm = ControlLoop(controller, backend, clock=SimulatedClock()).run(duration_s=4.0)
+    warm_s = time.perf_counter() - warm_started
+
+    controller.set_target(targets[0])
+    retarget = Retargeter(controller, targets, args.target_timeout)
+    clock = RealClock(spin_s=args.spin_us * 1e-6)
+    # A long run must not end on a burst of misses: count them all, end only on a real fault.
+    config = LoopConfig(max_missed_in_row=1000)
+    gc_was_enabled = gc.isenabled()
+    if args.gc == "freeze":
+        gc.collect()
+        gc.freeze()
+    elif args.gc == "off":
+        gc.collect()
+        gc.disable()
+    gc_before = [s["collections"] for s in gc.get_stats()]
+    try:
+        with MockBackend(START_Q, MOCK) as backend:
+            loop = ControlLoop(controller, backend, rate_hz=500, config=config, clock=clock)
+            result = loop.run(duration_s=args.duration, until=retarget)
+            series = loop.series()
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+        if args.gc == "freeze":
+            gc.unfreeze()
+    gc_collections = [a - b for a, b in zip((s["collections"] for s in gc.get_stats()), gc_before, strict=True)]
+
+    stats = result.stats
+    summary = stats.to_dict()
+    slowest = np.argsort(series.cycle_time_s)[::-1][:10]
+    latest = np.argsort(series.jitter_s)[::-1][:10]
+    jitter_us = series.jitter_s * 1e6
+    measured = {
+        "missed_deadlines_percent": summary["missed_deadlines_percent"],
+        "jitter_p99_us": summary["jitter_us"]["p99"],
+    }
+    row = {
+        "benchmark": "ControlLoop at 500 Hz in real time on MockBackend, full controller (hybrid, obstacle policy)",
+        "command": " ".join(["python benchmarks/bench_loop.py", *(sys.argv[1:] if argv is None else argv)]),
+        "started": started,
+        "machine": {**machine, "load_average_1_5_15_after": [round(v, 2) for v in os.getloadavg()]},
+        "code": code_state(),
+        "config": {
+            "duration_s": args.duration,
+            "rate_hz": 500,
+            "policy": POLICY,
+            "mode": "hybrid",
+            "scene_seed": args.seed,
+            "obstacles": len(scene.obstacles),
+            "clock": f"RealClock(spin_s={args.spin_us * 1e-6:g})",
+            "gc": args.gc,
+            "loop_config": {"max_stale_cycles": config.max_stale_cycles, "max_missed_in_row": config.max_missed_in_row},
+            "mock": {
+                "time_constant_s": MOCK.time_constant_s,
+                "command_delay_cycles": MOCK.command_delay_cycles,
+                "state_delay_cycles": MOCK.state_delay_cycles,
+                "noise_rad": MOCK.noise_rad,
+                "noise_rad_s": MOCK.noise_rad_s,
+                "drop_probability": MOCK.drop_probability,
+            },
+            "retarget": f"measured TCP within {REACHED_M * 1e3:g} mm, or after {args.target_timeout} s",
+        },
+        "targets": TARGETS,
+        "measured": measured,
+        "meets_targets": {
+            "missed_deadlines": measured["missed_deadlines_percent"] <= TARGETS["missed_deadlines_percent_max"],
+            "jitter_p99": measured["jitter_p99_us"] is not None
+            and measured["jitter_p99_us"] <= TARGETS["jitter_p99_us_max"],
+        },
+        "result": result.to_dict(),
+        "jitter_cycles_over_us": {str(t): int(np.sum(jitter_us > t)) for t in (50, 100, 250, 500, 1000, 2000)},
+        "slowest_cycles": [
+            {
+                "index": int(k),
+                "cycle_time_us": round(1e6 * series.cycle_time_s[k], 1),
+                "step_us": round(1e6 * series.step_s[k], 1),
+                "jitter_us": round(1e6 * series.jitter_s[k], 1),
+            }
+            for k in slowest
+        ],
+        "latest_starts": [{"index": int(k), "jitter_us": round(1e6 * series.jitter_s[k], 1)} for k in latest],
+        "gc_collections_during_run": gc_collections,
+        "work": {
+            "targets_reached": retarget.reached,
+            "target_timeouts": retarget.timeouts,
+            "median_reach_s": (float(np.median(retarget.reach_cycles)) / 500.0) if retarget.reach_cycles else None,
+        },
+        "warm_up": {"wall_s": round(warm_s, 3), "outcome": warm.outcome, "loop_warm_up_s": round(loop.warm_up_s, 4)},
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(row, indent=1) + "\n")
+    print(json.dumps({"measured": measured, "meets_targets": row["meets_targets"], "work": row["work"]}, indent=1))
+    print(f"outcome {result.outcome}: {result.reason}; stats {json.dumps(summary)}")
+    print(f"wrote {args.out}")
+    return 0 if result.ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
