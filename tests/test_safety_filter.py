@@ -203,3 +203,26 @@ def test_brake_is_feasible_with_the_limits_hard() -> None:
     res = f.brake(_state(q), np.zeros(6))
     assert res.status == "limited" and res.x is not None
     assert np.all(np.abs(res.x) <= robot.limits.jerk * 0.002**2 + 1e-12)
+
+
+def test_filter_with_a_task_term_keeps_the_stack_rows() -> None:
+    """With a task term the QP keeps the stack's rows one for one (the soft-lead fallback masks them)."""
+    robot = RobotModel.from_name("ur5e")
+    q = np.array(START_Q)
+    tcp = robot.tcp_position(q)
+    f = SafetyFilter(
+        robot, CollisionModel(robot, [Sphere(tcp + np.array([0.0, 0.0, 0.08]), 0.03)]), robot.limits, SafetyConfig()
+    )
+    state = MotionState(q, np.zeros(6), np.zeros(6))
+    st = f.stack(state)
+    J = robot.frame_jacobian(q, robot.tcp_frame)[:3]
+    task = TaskTerm(J, np.array([0.0, 0.0, 0.1]), 100.0)
+    qp = f.qp(st, np.zeros(6), task=task)
+    assert qp.G.shape == st.G.shape and np.array_equal(qp.G, st.G)
+    pure = build_qp([], np.zeros(6), task=task)
+    np.testing.assert_array_equal(qp.P, pure.P)
+    np.testing.assert_array_equal(qp.c, pure.c)
+    moving = MotionState(q, np.linalg.pinv(J) @ np.array([0.0, 0.0, 0.5]), np.zeros(6))  # toward the obstacle
+    res = f.filter(moving, moving.qd, task=task)  # the nominal QP is infeasible: the soft-lead retry runs
+    assert "relaxed" in res.active
+    assert res.status == "limited" or res.x is None

@@ -489,9 +489,11 @@ class SafetyFilter:
     def qp(self, st: Stack, x_ref: np.ndarray, weight_ref: float = 1.0, task: TaskTerm | None = None) -> QP:
         """The filter's QP over ``st``: the QP :func:`build_qp` makes of ``st.constraints()`` (same cost and
         feasible set; ``build_qp`` also folds single-joint rows into the bounds), assembled without parsing."""
-        if task is not None or weight_ref != 1.0:
-            return build_qp(st.constraints(), x_ref, weight_ref, task)
-        return QP(self._P, -(1.0 + 1e-6) * x_ref, st.G, st.h, st.lb, st.ub, st.labels)
+        if task is None and weight_ref == 1.0:
+            return QP(self._P, -(1.0 + 1e-6) * x_ref, st.G, st.h, st.lb, st.ub, st.labels)
+        # build_qp's cost (the rows stay the stack's own, so that masks over them such as st.lead still apply)
+        cost = build_qp([], x_ref, weight_ref, task)
+        return QP(cost.P, cost.c, st.G, st.h, st.lb, st.ub, st.labels)
 
     def brake(self, state: MotionState, x_brake: np.ndarray) -> FilterResult:
         """The controlled stop's next velocity: closest to ``x_brake`` [rad/s] (the smoother's brake) with the
