@@ -295,8 +295,10 @@ class CollisionModel:
         groups: list[list[int]] = [[i for i, p in enumerate(pairs) if p.obstacle == k] for k in range(len(obstacles))]
         groups.append([i for i, p in enumerate(pairs) if p.kind == "table"])
         groups.append([i for i, p in enumerate(pairs) if p.kind == "self"])
-        # (GeometryData, its results, members, kind, obstacle index), in KINDS order.
-        self._groups: list[tuple[pin.GeometryData, list[coal.DistanceResult], tuple[int, ...], str, int]] = []
+        # (GeometryData, its results, members, kind, the members' results), in KINDS order.
+        self._groups: list[
+            tuple[pin.GeometryData, list[coal.DistanceResult], tuple[int, ...], str, list[coal.DistanceResult]]
+        ] = []
         for members in groups:
             if not members:
                 continue
@@ -306,9 +308,10 @@ class CollisionModel:
             gd.deactivateAllCollisionPairs()
             for index in members:
                 gd.activateCollisionPair(index)
-            first = pairs[members[0]]
-            # A plain list of the (live) result objects: indexing it is cheaper than indexing the bound vector.
-            self._groups.append((gd, list(gd.distanceResults), tuple(members), first.kind, first.obstacle))
+            # Plain lists of the (live) result objects, all and the group's own: cheaper than the bound vector.
+            results = list(gd.distanceResults)
+            own = [results[i] for i in members]
+            self._groups.append((gd, results, tuple(members), pairs[members[0]].kind, own))
 
     # -- obstacles ------------------------------------------------------------------------------------------------
 
@@ -399,7 +402,7 @@ class CollisionModel:
         p_other: list[np.ndarray] = []
         normal: list[np.ndarray] = []
         bounds: dict[str, tuple[int, int]] = {}
-        for gd, results, members, kind, _ in self._groups:
+        for gd, results, members, kind, mine in self._groups:
             pin.updateGeometryPlacements(model, data, gm, gd)
             best = results[pin.computeDistances(gm, gd)].min_distance
             if best < nearest:
@@ -408,8 +411,7 @@ class CollisionModel:
                 continue
             start = bounds[kind][0] if kind in bounds else len(index)
             both = kind == "self"  # the other witness point moves only for self pairs; else p_o = p_r + d n
-            for i in members:
-                res = results[i]
+            for i, res in zip(members, mine, strict=True):
                 d = res.min_distance
                 if d < influence_m:
                     index.append(i)

@@ -278,6 +278,8 @@ def solve_qp(qp: QP, solver: str = "daqp", initvals: np.ndarray | None = None, d
     return QPSolution("optimal", x, elapsed)
 
 
+#: daqp's constraint-sense flags are C ints (the dtype is looked up once: converting ``c_int`` costs microseconds).
+_C_INT = np.dtype(c_int)
 #: What daqp takes for an infinite bound.
 _DAQP_INF = 1e30
 
@@ -286,7 +288,7 @@ def _solve_daqp(qp: QP) -> np.ndarray | None:
     """``daqp.solve`` on ``qp`` as qpsolvers' daqp backend calls it: the bounds as its first ``n`` simple
     constraints, the rows of ``G`` after them (all inequalities). ``None`` when daqp finds no solution."""
     upper, lower = kernels.daqp_limits(qp.lb, qp.ub, qp.h, _DAQP_INF)
-    x, _, exitflag, _ = daqp.solve(qp.P, qp.c, qp.G, upper, lower, np.zeros(upper.shape[0], dtype=c_int))
+    x, _, exitflag, _ = daqp.solve(qp.P, qp.c, qp.G, upper, lower, np.zeros(upper.shape[0], dtype=_C_INT))
     return x if exitflag > 0 else None
 
 
@@ -382,6 +384,8 @@ class SafetyFilter:
         self._pair_row_clearance = self._pair_clearance + CLEARANCE_BUFFER_M
         self._pair_relative = np.array([p.kind == "self" for p in pairs], dtype=np.bool_)
         self._no_velocity = np.zeros((len(pairs), 3))
+        self._lead_pattern = np.tile(np.array([False, True]), len(pairs))
+        self._lead_pattern.setflags(write=False)
 
     def stack(self, state: MotionState, relaxed: bool = False, near: tuple[float, NearSet] | None = None) -> Stack:
         """Every constraint at the command ``state`` (:class:`Stack`).
@@ -404,11 +408,14 @@ class SafetyFilter:
         k = pairs.size
         if k:
             G, h, rows = self._distance_rows(pairs, state.qd, relaxed)
-            labels = tuple(label for label, c in rows for _ in range(c.G.shape[0]))
-            row_group = np.repeat(np.arange(len(rows)), [c.G.shape[0] for _, c in rows])
-            lead = np.zeros(G.shape[0], dtype=bool)
-            if G.shape[0] == 2 * k:  # damper and lead row per pair, interleaved
-                lead[1::2] = True
+            labels = sum(((label,) * c.G.shape[0] for label, c in rows), ())
+            row_group = np.empty(G.shape[0], dtype=np.int64)
+            end = 0
+            for g, (_, c) in enumerate(rows):
+                row_group[end : end + c.G.shape[0]] = g
+                end += c.G.shape[0]
+            # Damper and lead row per pair, interleaved (or damper rows only).
+            lead = self._lead_pattern[: G.shape[0]] if G.shape[0] == 2 * k else self._lead_pattern[:0]
             intrusion = self._intrusion(pairs)
         else:
             G, h, labels, row_group = np.empty((0, robot.nq)), np.empty(0), (), np.empty(0, dtype=np.int64)
