@@ -41,7 +41,7 @@ from ippo_ctrl.rl.policy import Policy
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import JointLimits, RobotModel
 from ippo_ctrl.safety import MotionState, SafetyConfig, SafetyFilter
-from ippo_ctrl.safety._kernels import within_limits
+from ippo_ctrl.safety._kernels import advance, max_abs_diff, within_limits
 from ippo_ctrl.scene import START_Q
 from ippo_ctrl.shapes import Sphere
 from ippo_ctrl.smoothing import Smoother
@@ -104,6 +104,12 @@ class JointCommand(NamedTuple):
     qdd: np.ndarray
     status: str
     diagnostics: Diagnostics
+
+
+def _next(cmd: MotionState, x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(q, qd, qdd)`` of the cycle that runs at the velocity ``x`` [rad/s] from the command ``cmd``."""
+    q, qdd = advance(cmd.q, cmd.qd, x, dt)
+    return q, x, qdd
 
 
 def _check_number(value: object, name: str, low: float = 0.0, high: float = math.inf, open_low: bool = True) -> None:
@@ -346,7 +352,7 @@ class Controller:
             self._cmd = MotionState(q.copy(), qd0, np.zeros(nq))
         cmd = self._cmd
         if not problem:
-            gap = float(np.max(np.abs(q - cmd.q)))
+            gap = max_abs_diff(q, cmd.q)
             if gap > self.config.tracking_tolerance_rad:
                 problem = (
                     f"state is {gap:.4g} rad from the last command "
@@ -403,7 +409,7 @@ class Controller:
             out, status = smoothed, "ok"
         elif result.status == "limited" and result.x is not None:
             x = result.x
-            out = MotionState(cmd.q + x * self.dt_s, x, (x - cmd.qd) / self.dt_s)
+            out = MotionState(*_next(cmd, x, self.dt_s))
             status = "limited" if result.active else "ok"
         else:
             self._stop_reason = f"safety QP {result.status}: {result.message}"
@@ -467,7 +473,7 @@ class Controller:
                 result = self.safety_filter.brake(cmd, out.qd)
                 if result.status == "limited" and result.x is not None:
                     x = result.x
-                    out = MotionState(cmd.q + x * self.dt_s, x, (x - cmd.qd) / self.dt_s)
+                    out = MotionState(*_next(cmd, x, self.dt_s))
                     active = result.active
         failure, clearance = self._guard(out, cmd, check_clearance=False)
         if failure:

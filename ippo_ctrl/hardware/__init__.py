@@ -3,6 +3,7 @@
 * :class:`Backend`: the interface every robot implements (connect, read_state, send, stop, close, health);
 * :class:`MockBackend`: an in-memory arm with tracking lag, latency, noise, dropped packets and faults;
 * :class:`PyBulletBackend`: PyBullet physics at the control period (pybullet imported on connect);
+* :class:`URRTDEBackend`: a UR e-Series arm over RTDE through ``ur-rtde`` (imported on connect);
 * :class:`ControlLoop`: the fixed-rate loop (deadlines, stale-state watchdog, continuity guard, a stop on
   every way out) and its :class:`LoopResult`.
 
@@ -27,6 +28,7 @@ from ippo_ctrl.hardware.loop import (
 )
 from ippo_ctrl.hardware.mock import FAULT_KINDS, Fault, MockBackend, MockConfig
 from ippo_ctrl.hardware.pybullet_backend import PyBulletBackend
+from ippo_ctrl.hardware.ur_rtde_backend import EmergencyStopError, ServoConfig, URRTDEBackend
 
 __all__ = [
     "FAULT_FLAGS",
@@ -40,6 +42,7 @@ __all__ = [
     "CommandGuard",
     "ConnectionLostError",
     "ControlLoop",
+    "EmergencyStopError",
     "Fault",
     "LoopConfig",
     "LoopCycle",
@@ -52,6 +55,8 @@ __all__ = [
     "ProtectiveStopError",
     "PyBulletBackend",
     "RealClock",
+    "ServoConfig",
     "SimulatedClock",
+    "URRTDEBackend",
     "brake_step",
 ]

@@ -254,8 +254,12 @@ def daqp_limits(lb: np.ndarray, ub: np.ndarray, h: np.ndarray, inf: float) -> tu
 @njit(cache=True)
 def clamp_and_excess(
     x: np.ndarray, lb: np.ndarray, ub: np.ndarray, G: np.ndarray, h: np.ndarray
-) -> tuple[np.ndarray, float]:
-    """``x`` clamped into ``[lb, ub]`` and the largest ``(G x - h)_r`` there (``-inf`` without rows)."""
+) -> tuple[np.ndarray, float, bool]:
+    """``x`` clamped into ``[lb, ub]``, the largest ``(G x - h)_r`` there (``-inf`` without rows), and whether
+    every entry of ``x`` was finite (when not, the other two mean nothing)."""
+    for v in x:
+        if not math.isfinite(v):
+            return x, np.inf, False
     out = np.minimum(np.maximum(x, lb), ub)
     excess = -np.inf
     for r in range(G.shape[0]):
@@ -263,4 +267,22 @@ def clamp_and_excess(
         for i in range(out.shape[0]):
             v += G[r, i] * out[i]
         excess = max(excess, v)
-    return out, excess
+    return out, excess, True
+
+
+@njit(cache=True)
+def max_abs_diff(a: np.ndarray, b: np.ndarray) -> float:
+    """``max |a - b|`` (NaN when any entry is NaN)."""
+    worst = 0.0
+    for i in range(a.shape[0]):
+        d = abs(a[i] - b[i])
+        if d != d:
+            return np.nan
+        worst = max(worst, d)
+    return worst
+
+
+@njit(cache=True)
+def advance(q: np.ndarray, qd: np.ndarray, x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The command of one cycle at the velocity ``x``: ``q + x dt`` and the acceleration ``(x - qd) / dt``."""
+    return q + x * dt, (x - qd) / dt

@@ -270,9 +270,10 @@ def solve_qp(qp: QP, solver: str = "daqp", initvals: np.ndarray | None = None, d
     if x is None:
         return QPSolution("infeasible", None, elapsed, f"{solver} found no solution")
     x = np.asarray(x, dtype=float)
-    if not math.isfinite(float(x.sum())):
+    clamped, excess, finite = kernels.clamp_and_excess(x, qp.lb, qp.ub, qp.G, qp.h)  # the solver's bound tolerance
+    if not finite:
         return QPSolution("non_finite", None, elapsed, f"{solver} returned {x.tolist()}")
-    x, excess = kernels.clamp_and_excess(x, qp.lb, qp.ub, qp.G, qp.h)  # the solver's tolerance on the bounds
+    x = clamped
     if excess > FEASIBILITY_TOL:
         return QPSolution("infeasible", None, elapsed, f"{solver}'s solution violates a row by {excess:.3g}")
     return QPSolution("optimal", x, elapsed)
@@ -370,6 +371,7 @@ class SafetyFilter:
             "table": config.table_clearance_m,
             "self": config.self_clearance_m,
         }
+        self._largest_need = max(self._need.values())
         self._P = (1.0 + 1e-6) * np.eye(robot.nq)  # build_qp's cost for weight_ref = 1
         # Per pair of the collision model: its clearance, the distance its rows keep, whether both points move.
         # (The pairs are fixed when the obstacle count is: CollisionModel.set_obstacles rebuilds otherwise.)
@@ -470,6 +472,8 @@ class SafetyFilter:
         return G, h, views
 
     def _intrusion(self, near: NearSet) -> str:
+        if float(near.distance.min()) >= self._largest_need:  # the common case, in one reduction
+            return ""
         if not np.any(near.distance < self._pair_clearance[near.index]):
             return ""
         for kind in KINDS:

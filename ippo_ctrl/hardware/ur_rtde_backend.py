@@ -1,0 +1,365 @@
+"""A Universal Robots e-Series arm over RTDE, through the ``ur-rtde`` library (imported in :meth:`connect`).
+
+State: :meth:`URRTDEBackend.read_state` reads ``RTDEReceiveInterface`` (``getActualQ`` [rad],
+``getActualQd`` [rad/s], ``getTimestamp`` [s], the controller's own clock, so a repeated timestamp is a stale
+state) and first checks ``getSafetyStatusBits`` (REFERENCE §4: bit 2 protective stopped, bits 5-7 emergency
+stopped): a protective stop raises :class:`~ippo_ctrl.hardware.ProtectiveStopError`, an emergency stop
+:class:`EmergencyStopError` (a subclass of it: the arm has halted on its own either way); both show in
+:meth:`~URRTDEBackend.health` as ``"protective_stop"``. A receive interface that reports ``isConnected() ==
+False`` raises :class:`~ippo_ctrl.hardware.ConnectionLostError`, and so does a controller clock that has not
+advanced for ``lost_after_s`` [s] of wall time (a link that stalls that long is treated as lost; shorter stalls
+come back as stale states, flagged ``"stalled"`` after ``stalled_after_s``).
+
+Commands: :meth:`~URRTDEBackend.send` calls ``RTDEControlInterface.servoJ(q, speed, acceleration, t,
+lookahead_time, gain)`` with the validated servo parameters (:class:`ServoConfig`: ``t`` in [0.002, 0.2] s,
+lookahead 0.03-0.2 s, gain 100-2000, REFERENCE §3) and :meth:`~URRTDEBackend.stop` calls ``servoStop``
+(then ``stopJ`` when ``servoStop`` cannot). Every ``False`` a ``ur-rtde`` call returns becomes an error: a
+protective/emergency stop if the safety bits say so, :class:`ConnectionLostError` if the control link is down,
+:class:`~ippo_ctrl.hardware.BackendError` otherwise. With ``control=False`` (or when no control interface
+could be connected) :meth:`send` and :meth:`stop` raise ``BackendError("... control interface not
+connected ...")``: a receive-only backend observes the arm and never claims to have stopped it.
+
+Reconnect policy: the backend never retries on its own. Every failure is raised to the caller (the
+:class:`~ippo_ctrl.hardware.ControlLoop` then ends the run and commands a stop). Calling :meth:`connect`
+again after a lost link or a stop throws away both interfaces and builds fresh ones (a fresh control
+interface uploads its URScript again, the ``reuploadScript`` of ``ur-rtde``; the arm must not be protective-
+or emergency-stopped, else ``connect`` raises), then reads the measured ``q``. The trajectory is re-seeded from
+that measured state: the first :meth:`send` after a ``connect`` must lie within ``reseed_tolerance_rad`` [rad]
+of it on every joint (else ``BackendError``), so a controller that kept integrating its own old command
+cannot make the arm jump. ``ControlLoop.start`` resets the controller from the first state read, which
+satisfies this.
+
+``ur-rtde`` is not thread-safe: use one backend from one thread.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ippo_ctrl.controller import JointCommand, RobotState
+from ippo_ctrl.exceptions import ConfigurationError
+from ippo_ctrl.hardware.backend import Backend, BackendHealth
+from ippo_ctrl.hardware.errors import BackendError, ConnectionLostError, ProtectiveStopError
+
+#: ``safety_status_bits`` bit of a protective stop.
+PROTECTIVE_STOP_BIT = 2
+#: ``safety_status_bits`` bits of an emergency stop (system, robot, any).
+EMERGENCY_STOP_BITS = (5, 6, 7)
+#: Number of joints of a UR arm.
+N_JOINTS = 6
+
+NOT_CONNECTED = "control interface not connected"
+
+
+class EmergencyStopError(ProtectiveStopError):
+    """The robot reports an emergency stop (safety status bits 5-7): it has halted and needs a person."""
+
+
+def _finite(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    """Parameters of ``servoJ`` (UR's ranges, REFERENCE §3; ``ur-rtde`` rejects values outside them).
+
+    Attributes:
+        time_s: How long [s] each set-point is followed (the control period; 0.002 at 500 Hz), in [0.002, 0.2].
+        lookahead_time_s: Lookahead [s] that smooths the trajectory, in [0.03, 0.2] (UR default 0.1).
+        gain: Proportional gain of the tracking, in [100, 2000] (UR default 300).
+        speed_rad_s: ``speed`` argument of ``servoJ`` [rad/s] (not used by the controller today), in (0, 3.14].
+        acceleration_rad_s2: ``acceleration`` argument of ``servoJ`` [rad/s^2] (not used today), in (0, 40].
+        stop_deceleration_rad_s2: Deceleration [rad/s^2] of ``servoStop``/``stopJ``, in (0, 40].
+    """
+
+    time_s: float = 0.002
+    lookahead_time_s: float = 0.1
+    gain: float = 300.0
+    speed_rad_s: float = 0.5
+    acceleration_rad_s2: float = 0.5
+    stop_deceleration_rad_s2: float = 4.0
+
+    def __post_init__(self) -> None:
+        checks = (
+            ("time_s", 0.002, 0.2, "[s]"),
+            ("lookahead_time_s", 0.03, 0.2, "[s]"),
+            ("gain", 100.0, 2000.0, ""),
+        )
+        for name, low, high, unit in checks:
+            value = getattr(self, name)
+            if not (_finite(value) and low <= value <= high):
+                raise ConfigurationError(f"ServoConfig.{name} must be in [{low}, {high}] {unit}. Got: {value!r}")
+        for name, high in (("speed_rad_s", 3.14), ("acceleration_rad_s2", 40.0), ("stop_deceleration_rad_s2", 40.0)):
+            value = getattr(self, name)
+            if not (_finite(value) and 0 < value <= high):
+                raise ConfigurationError(f"ServoConfig.{name} must be in (0, {high}]. Got: {value!r}")
+
+
+def _import_receive() -> Callable[..., Any]:
+    try:
+        import rtde_receive
+    except ImportError as exc:
+        raise BackendError(f"ur-rtde is not installed (pip install ur-rtde): {exc}") from exc
+    return rtde_receive.RTDEReceiveInterface
+
+
+def _import_control() -> Callable[..., Any]:
+    try:
+        import rtde_control
+    except ImportError as exc:
+        raise BackendError(f"ur-rtde is not installed (pip install ur-rtde): {exc}") from exc
+    return rtde_control.RTDEControlInterface
+
+
+class URRTDEBackend(Backend):
+    """A UR e-Series arm over RTDE; see the module docs (reconnect policy included).
+
+    Args:
+        host: The robot's address (the controller's RTDE port is 30004, fixed by ``ur-rtde``).
+        frequency: RTDE output rate [Hz] asked of the controller (500 on e-Series, 125 on CB3).
+        servo: ``servoJ`` parameters (default :class:`ServoConfig`).
+        control: Connect ``RTDEControlInterface`` too (needed for :meth:`send` and :meth:`stop`).
+        stalled_after_s: Wall time [s] without a new controller timestamp after which health reports
+            ``"stalled"``.
+        lost_after_s: Wall time [s] without a new controller timestamp after which :meth:`read_state` raises
+            :class:`ConnectionLostError` (> ``stalled_after_s``).
+        reseed_tolerance_rad: Largest distance [rad] per joint of the first command after :meth:`connect`
+            from the measured ``q``.
+        receive_factory: Builds the receive interface as ``factory(host, frequency)`` (default
+            ``rtde_receive.RTDEReceiveInterface``, imported on connect); for tests.
+        control_factory: Builds the control interface likewise (default ``rtde_control.RTDEControlInterface``).
+        clock: Wall clock [s] for the stall timers (``time.monotonic``).
+    """
+
+    def __init__(
+        self,
+        host: str,
+        frequency: float = 500.0,
+        servo: ServoConfig | None = None,
+        control: bool = True,
+        stalled_after_s: float = 0.02,
+        lost_after_s: float = 0.5,
+        reseed_tolerance_rad: float = 0.05,
+        receive_factory: Callable[[str, float], Any] | None = None,
+        control_factory: Callable[[str, float], Any] | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not isinstance(host, str) or not host:
+            raise ConfigurationError(f"host must be a non-empty string. Got: {host!r}")
+        if not (_finite(frequency) and 0 < frequency <= 500):
+            raise ConfigurationError(f"frequency must be in (0, 500] [Hz]. Got: {frequency!r}")
+        self.servo = ServoConfig() if servo is None else servo
+        if not isinstance(self.servo, ServoConfig):
+            raise ConfigurationError(f"servo must be a ServoConfig. Got: {type(servo).__name__}")
+        if not (_finite(stalled_after_s) and stalled_after_s > 0):
+            raise ConfigurationError(f"stalled_after_s must be a finite number > 0 [s]. Got: {stalled_after_s!r}")
+        if not (_finite(lost_after_s) and lost_after_s > stalled_after_s):
+            raise ConfigurationError(
+                f"lost_after_s must be a finite number > stalled_after_s [s]. Got: {lost_after_s!r}"
+            )
+        if not (_finite(reseed_tolerance_rad) and reseed_tolerance_rad > 0):
+            raise ConfigurationError(f"reseed_tolerance_rad must be a finite number > 0. Got: {reseed_tolerance_rad!r}")
+        self.host = host
+        self.frequency = float(frequency)
+        self.use_control = bool(control)
+        self.stalled_after_s = float(stalled_after_s)
+        self.lost_after_s = float(lost_after_s)
+        self.reseed_tolerance_rad = float(reseed_tolerance_rad)
+        self._receive_factory = receive_factory
+        self._control_factory = control_factory
+        self._clock = clock
+        self._rx: Any = None
+        self._ctrl: Any = None
+        self._connected = False
+        self._lost = False
+        self._safety = ""  # "protective_stop", "emergency_stop" or ""
+        self._streaming = False
+        self._seed_q: np.ndarray | None = None
+        self._last_t: float | None = None
+        self._last_change_s = 0.0
+        self._last_state: RobotState | None = None
+        self._reads = self._stale_reads = self._sends = self._stops = self._errors = 0
+        self._last_error = ""
+
+    # -- helpers ------------------------------------------------------------------------------------------------
+
+    def _fail(self, exc: BackendError) -> BackendError:
+        self._errors += 1
+        self._last_error = f"{type(exc).__name__}: {exc}"
+        if isinstance(exc, ConnectionLostError):
+            self._lost = True
+            self._connected = False
+        return exc
+
+    def _call(self, what: str, fn: Callable[..., Any], *args: object) -> Any:
+        """Call a ur-rtde method; its RuntimeError (a socket error inside ur-rtde) means the link is lost."""
+        try:
+            return fn(*args)
+        except RuntimeError as exc:
+            raise self._fail(ConnectionLostError(f"UR {self.host}: {what} failed: {exc}")) from exc
+
+    def _check_safety(self) -> None:
+        bits = int(self._call("getSafetyStatusBits", self._rx.getSafetyStatusBits))
+        if any(bits & (1 << b) for b in EMERGENCY_STOP_BITS):
+            self._safety = "emergency_stop"
+            raise self._fail(EmergencyStopError(f"UR {self.host}: emergency stop (safety status bits {bits:#x})"))
+        if bits & (1 << PROTECTIVE_STOP_BIT):
+            self._safety = "protective_stop"
+            raise self._fail(ProtectiveStopError(f"UR {self.host}: protective stop (safety status bits {bits:#x})"))
+        self._safety = ""
+
+    def _disconnect(self) -> None:
+        for iface in (self._ctrl, self._rx):
+            if iface is not None:
+                with contextlib.suppress(Exception):  # the link may be gone already; we are discarding it
+                    iface.disconnect()
+        self._ctrl = self._rx = None
+
+    # -- Backend ------------------------------------------------------------------------------------------------
+
+    @property
+    def control_connected(self) -> bool:
+        """Whether a control interface is connected (so :meth:`send` and :meth:`stop` can reach the arm)."""
+        return self._ctrl is not None
+
+    def connect(self) -> None:
+        """Build fresh interfaces (see the reconnect policy in the module docs) and read the measured ``q``
+        that the first command must start from. Idempotent while the link is up and the arm not stopped."""
+        if self._connected and not self._lost and not self._safety:
+            return
+        self._disconnect()
+        self._connected = self._lost = self._streaming = False
+        make_rx = self._receive_factory or _import_receive()
+        try:
+            self._rx = make_rx(self.host, self.frequency)
+        except RuntimeError as exc:
+            raise self._fail(ConnectionLostError(f"UR {self.host}: RTDE receive interface: {exc}")) from exc
+        if not self._call("isConnected", self._rx.isConnected):
+            raise self._fail(ConnectionLostError(f"UR {self.host}: the RTDE receive interface is not connected"))
+        self._check_safety()
+        if self.use_control:
+            make_ctrl = self._control_factory or _import_control()
+            try:
+                self._ctrl = make_ctrl(self.host, self.frequency)
+            except RuntimeError as exc:
+                self._disconnect()
+                raise self._fail(ConnectionLostError(f"UR {self.host}: RTDE control interface: {exc}")) from exc
+            if not self._call("isConnected", self._ctrl.isConnected):
+                self._disconnect()
+                raise self._fail(ConnectionLostError(f"UR {self.host}: the RTDE control interface is not connected"))
+        self._connected = True
+        self._last_t, self._last_state = None, None
+        self._last_change_s = self._clock()
+        self._seed_q = self.read_state().q.copy()
+        self._reads -= 1  # the seed read is not the caller's
+
+    def read_state(self) -> RobotState:
+        """The newest state (q [rad], qd [rad/s], controller time t [s]); raises on a stop or a lost link."""
+        if self._rx is None or not self._connected:
+            raise self._fail(ConnectionLostError(f"UR {self.host}: not connected (call connect() first)"))
+        if not self._call("isConnected", self._rx.isConnected):
+            raise self._fail(ConnectionLostError(f"UR {self.host}: the RTDE connection is lost"))
+        self._check_safety()
+        t = float(self._call("getTimestamp", self._rx.getTimestamp))
+        q = np.array(self._call("getActualQ", self._rx.getActualQ), dtype=float)
+        qd = np.array(self._call("getActualQd", self._rx.getActualQd), dtype=float)
+        if q.shape != (N_JOINTS,) or qd.shape != (N_JOINTS,):
+            raise self._fail(BackendError(f"UR {self.host}: expected 6 joints. Got: q {q.tolist()}, qd {qd.tolist()}"))
+        now = self._clock()
+        if self._last_t is not None and t <= self._last_t:
+            if now - self._last_change_s > self.lost_after_s:
+                msg = f"UR {self.host}: no new state for {now - self._last_change_s:.3f} s (lost_after_s)"
+                raise self._fail(ConnectionLostError(msg))
+            self._stale_reads += 1
+        else:
+            self._last_t, self._last_change_s = t, now
+        self._reads += 1
+        self._last_state = RobotState(q, qd, t)
+        return self._last_state
+
+    def _control_error(self, what: str) -> BackendError:
+        """Why a control call returned False: a stop, a lost link, or else a refusal."""
+        with contextlib.suppress(ProtectiveStopError):
+            self._check_safety()
+        if self._safety == "emergency_stop":
+            return self._fail(EmergencyStopError(f"UR {self.host}: {what} returned False (emergency stop)"))
+        if self._safety == "protective_stop":
+            return self._fail(ProtectiveStopError(f"UR {self.host}: {what} returned False (protective stop)"))
+        if not self._call("isConnected", self._ctrl.isConnected):
+            return self._fail(ConnectionLostError(f"UR {self.host}: {what} returned False (control link lost)"))
+        return self._fail(BackendError(f"UR {self.host}: {what} returned False (control script not running?)"))
+
+    def send(self, command: JointCommand) -> None:
+        """``servoJ`` to ``command.q`` [rad] with the :class:`ServoConfig`; see the module docs."""
+        if self._ctrl is None:
+            raise self._fail(BackendError(f"UR {self.host}: {NOT_CONNECTED} (send needs RTDEControlInterface)"))
+        if not self._connected:
+            raise self._fail(ConnectionLostError(f"UR {self.host}: not connected (call connect() first)"))
+        try:
+            q = np.asarray(command.q, dtype=float)
+        except (AttributeError, TypeError, ValueError) as exc:
+            raise self._fail(BackendError(f"UR {self.host}: malformed command: {exc}")) from exc
+        if q.shape != (N_JOINTS,) or not np.all(np.isfinite(q)):
+            raise self._fail(BackendError(f"UR {self.host}: command must be 6 finite values [rad]. Got: {q.tolist()}"))
+        if self._seed_q is not None:
+            jump = float(np.max(np.abs(q - self._seed_q)))
+            if jump > self.reseed_tolerance_rad:
+                msg = (
+                    f"UR {self.host}: the first command after connect is {jump:.4f} rad from the measured q "
+                    f"(> {self.reseed_tolerance_rad}); re-seed the trajectory from read_state()"
+                )
+                raise self._fail(BackendError(msg))
+        s = self.servo
+        args = (q.tolist(), s.speed_rad_s, s.acceleration_rad_s2, s.time_s, s.lookahead_time_s, s.gain)
+        if not self._call("servoJ", self._ctrl.servoJ, *args):
+            raise self._control_error("servoJ")
+        self._seed_q = None
+        self._streaming = True
+        self._sends += 1
+
+    def stop(self) -> None:
+        """``servoStop`` (``stopJ`` if that fails) at ``stop_deceleration_rad_s2``; raises when it cannot reach
+        the arm (no control interface, a lost link): the robot's own watchdog must then stop it."""
+        self._stops += 1
+        if self._ctrl is None:
+            raise self._fail(BackendError(f"UR {self.host}: {NOT_CONNECTED}: stop cannot reach the robot"))
+        decel = self.servo.stop_deceleration_rad_s2
+        if self._call("servoStop", self._ctrl.servoStop, decel) is False:
+            self._call("stopJ", self._ctrl.stopJ, decel)  # returns None in ur-rtde 1.6
+        self._streaming = False
+
+    def close(self) -> None:
+        """Stop the arm if it was streaming (an error there is recorded, not raised), then disconnect."""
+        if self._streaming and self._ctrl is not None:
+            with contextlib.suppress(BackendError):
+                self.stop()
+        self._disconnect()
+        self._connected = False
+        self._streaming = False
+
+    def health(self) -> BackendHealth:
+        """The link, the safety state and the counters."""
+        faults = []
+        if self._lost:
+            faults.append("connection_lost")
+        if self._safety:
+            faults.append("protective_stop")
+        if self._connected and self._last_t is not None and self._clock() - self._last_change_s > self.stalled_after_s:
+            faults.append("stalled")
+        return BackendHealth(
+            connected=self._connected,
+            faults=tuple(faults),
+            last_error=self._last_error,
+            reads=self._reads,
+            stale_reads=self._stale_reads,
+            sends=self._sends,
+            stops=self._stops,
+            errors=self._errors,
+        )
