@@ -76,3 +76,14 @@ def test_controller_and_safety_never_import_the_hardware_layer() -> None:
 def test_the_block_really_blocks() -> None:
     result = subprocess.run([sys.executable, "-c", BLOCK + "import pybullet\n"], capture_output=True, text=True)
     assert result.returncode != 0 and "blocked on purpose: pybullet" in result.stderr
+
+
+def test_the_hardware_layer_imports_ur_rtde_only_on_connect() -> None:
+    code = (
+        "import sys\nimport ippo_ctrl.hardware\n"
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('rtde_receive', 'rtde_control', 'rtde_io')]\n"
+        "assert not bad, bad\nprint('ok')\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "ok"
