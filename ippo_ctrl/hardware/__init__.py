@@ -4,6 +4,8 @@
 * :class:`MockBackend`: an in-memory arm with tracking lag, latency, noise, dropped packets and faults;
 * :class:`PyBulletBackend`: PyBullet physics at the control period (pybullet imported on connect);
 * :class:`URRTDEBackend`: a UR e-Series arm over RTDE through ``ur-rtde`` (imported on connect);
+* :class:`CANBackend`: CiA 402 drives in cyclic synchronous position over CANopen through ``python-can``
+  (imported on connect); the wire constants in :mod:`ippo_ctrl.hardware.cia402`;
 * :class:`ControlLoop`: the fixed-rate loop (deadlines, stale-state watchdog, continuity guard, a stop on
   every way out) and its :class:`LoopResult`.
 
@@ -12,6 +14,7 @@ no simulator.
 """
 
 from ippo_ctrl.hardware.backend import FAULT_FLAGS, Backend, BackendHealth, brake_step
+from ippo_ctrl.hardware.can_backend import CANBackend
 from ippo_ctrl.hardware.clock import Clock, RealClock, SimulatedClock
 from ippo_ctrl.hardware.errors import BackendError, ConnectionLostError, ProtectiveStopError
 from ippo_ctrl.hardware.guard import CommandGuard
@@ -38,6 +41,7 @@ __all__ = [
     "Backend",
     "BackendError",
     "BackendHealth",
+    "CANBackend",
     "Clock",
     "CommandGuard",
     "ConnectionLostError",
