@@ -101,6 +101,26 @@ class Backend(abc.ABC):
     def health(self) -> BackendHealth:
         """The link's state and counters now."""
 
+    # -- the counters every backend keeps (read by health()) -----------------------------------------------------
+
+    def _reset_counters(self) -> None:
+        """Zero the read/send/stop/error counters and forget the last error."""
+        self._reads = self._stale_reads = self._sends = self._stops = self._errors = 0
+        self._last_error = ""
+
+    def _health(self, connected: bool, faults: tuple[str, ...] = ()) -> BackendHealth:
+        """A :class:`BackendHealth` from the counters, with the backend's own ``connected`` and ``faults``."""
+        return BackendHealth(
+            connected=connected,
+            faults=faults,
+            last_error=self._last_error,
+            reads=self._reads,
+            stale_reads=self._stale_reads,
+            sends=self._sends,
+            stops=self._stops,
+            errors=self._errors,
+        )
+
     def __enter__(self) -> Backend:
         self.connect()
         return self

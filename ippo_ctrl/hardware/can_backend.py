@@ -153,8 +153,7 @@ class CANBackend(Backend):
         self._stalled = False
         self._seed_q: np.ndarray | None = None
         self._state: RobotState | None = None
-        self._reads = self._stale_reads = self._sends = self._stops = self._errors = 0
-        self._last_error = ""
+        self._reset_counters()
 
     # -- bus I/O ---------------------------------------------------------------------------------------------
 
@@ -429,13 +428,4 @@ class CANBackend(Backend):
             faults.append("stalled")
         if self._drive_fault:
             faults.append("error")
-        return BackendHealth(
-            connected=self._enabled and not self._lost,
-            faults=tuple(faults),
-            last_error=self._last_error,
-            reads=self._reads,
-            stale_reads=self._stale_reads,
-            sends=self._sends,
-            stops=self._stops,
-            errors=self._errors,
-        )
+        return self._health(self._enabled and not self._lost, tuple(faults))

@@ -170,8 +170,7 @@ class MockBackend(Backend):
         #: Every accepted command (``record=True``), in order.
         self.sent: list[JointCommand] = []
         self._connected = False
-        self._reads = self._stale_reads = self._sends = self._stops = self._errors = 0
-        self._last_error = ""
+        self._reset_counters()
         self._reset_arm()
 
     def _reset_arm(self) -> None:
@@ -349,13 +348,4 @@ class MockBackend(Backend):
             faults.append("protective_stop")
         if self._active("stall", max(self._reads - 1, 0)) is not None:
             faults.append("stalled")
-        return BackendHealth(
-            connected=self._connected,
-            faults=tuple(faults),
-            last_error=self._last_error,
-            reads=self._reads,
-            stale_reads=self._stale_reads,
-            sends=self._sends,
-            stops=self._stops,
-            errors=self._errors,
-        )
+        return self._health(self._connected, tuple(faults))

@@ -72,8 +72,7 @@ class PyBulletBackend(Backend):
         self._target = None if target is None else np.asarray(target, dtype=float)
         self._obstacles = tuple(obstacles)
         self._sim: PyBulletSim | None = None
-        self._reads = self._stale_reads = self._sends = self._stops = self._errors = 0
-        self._last_error = ""
+        self._reset_counters()
         self._t = 0.0
         self._last: tuple[np.ndarray, np.ndarray] | None = None  # last commanded (q, qd)
         self._braking = False
@@ -170,13 +169,4 @@ class PyBulletBackend(Backend):
 
     def health(self) -> BackendHealth:
         """Connected while the PyBullet client is up; the counters."""
-        return BackendHealth(
-            connected=self._sim is not None and not self._sim.closed,
-            faults=(),
-            last_error=self._last_error,
-            reads=self._reads,
-            stale_reads=self._stale_reads,
-            sends=self._sends,
-            stops=self._stops,
-            errors=self._errors,
-        )
+        return self._health(self._sim is not None and not self._sim.closed, ())

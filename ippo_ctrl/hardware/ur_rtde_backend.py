@@ -185,8 +185,7 @@ class URRTDEBackend(Backend):
         self._last_t: float | None = None
         self._last_change_s = 0.0
         self._last_state: RobotState | None = None
-        self._reads = self._stale_reads = self._sends = self._stops = self._errors = 0
-        self._last_error = ""
+        self._reset_counters()
 
     # -- helpers ------------------------------------------------------------------------------------------------
 
@@ -353,13 +352,4 @@ class URRTDEBackend(Backend):
             faults.append("protective_stop")
         if self._connected and self._last_t is not None and self._clock() - self._last_change_s > self.stalled_after_s:
             faults.append("stalled")
-        return BackendHealth(
-            connected=self._connected,
-            faults=tuple(faults),
-            last_error=self._last_error,
-            reads=self._reads,
-            stale_reads=self._stale_reads,
-            sends=self._sends,
-            stops=self._stops,
-            errors=self._errors,
-        )
+        return self._health(self._connected, tuple(faults))
