@@ -1,0 +1,165 @@
+"""The Controller in closed loop with MuJoCo: the Sim-to-Sim counterpart of :mod:`ippo_ctrl.closed_loop`.
+
+One episode (:meth:`MuJoCoClosedLoop.run`) on one scene, the way :class:`~ippo_ctrl.closed_loop.ClosedLoop`
+runs it against PyBullet: reset the arm to the start pose and the controller to the scene (target and
+obstacles), then every 2 ms cycle read the simulated joint state, call :meth:`Controller.step`, send the
+command to MuJoCo's joint servos (:class:`~ippo_ctrl.sim.MuJoCoSim`) and advance the physics by one 2 ms step.
+
+The MuJoCo world holds the robot alone: the controller is given the scene's obstacles and keeps its clearances
+by itself, and contacts are PyBullet's to check (:mod:`ippo_ctrl.closed_loop`). So the trace's simulator
+clearances are ``inf`` and its contacts ``False``; success is "error below the threshold at some cycle".
+
+**Tracking.** MuJoCo's servos are second order (stiffness and damping, gravity compensated; see
+:mod:`ippo_ctrl.sim.mujoco_sim`), unlike PyBullet's velocity-level motors that land on the command in one
+step; the commanded velocity is therefore always sent as the servo's velocity set-point (feed-forward), and
+the joints lag the command by up to ~1e-3 rad while they accelerate, ~1e-12 rad at rest.
+
+Only :mod:`ippo_ctrl.sim` imports mujoco; this module uses it through :class:`~ippo_ctrl.sim.MuJoCoSim`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from ippo_ctrl.closed_loop import ClosedLoopConfig, EpisodeResult, Trace, summarize
+from ippo_ctrl.controller import Controller, RobotState
+from ippo_ctrl.exceptions import ConfigurationError
+from ippo_ctrl.scene import START_Q, Scene
+from ippo_ctrl.sim import MuJoCoSim, MuJoCoSimConfig
+
+
+class MuJoCoClosedLoop:
+    """Runs a :class:`Controller` against a MuJoCo arm, one 2 ms physics step per control cycle.
+
+    Args:
+        controller: The controller; its robot model is the URDF MuJoCo's model is built from.
+        config: Episode settings (``duration_s``, ``thresholds_mm``, ``warm_up_cycles``); the PyBullet-only
+            fields (``velocity_feedforward``, ``clearance_range_m``, ``solver_iterations``) are not used.
+        sim_config: MuJoCo's physics and servo settings; its ``time_step_s`` is set to the controller's cycle.
+    """
+
+    def __init__(
+        self,
+        controller: Controller,
+        config: ClosedLoopConfig | None = None,
+        sim_config: MuJoCoSimConfig | None = None,
+    ) -> None:
+        self.controller = controller
+        self.config = config = ClosedLoopConfig() if config is None else config
+        if not isinstance(config, ClosedLoopConfig):
+            raise ConfigurationError(f"config must be a ClosedLoopConfig. Got: {type(config).__name__}")
+        sim_config = MuJoCoSimConfig() if sim_config is None else sim_config
+        if not isinstance(sim_config, MuJoCoSimConfig):
+            raise ConfigurationError(f"sim_config must be a MuJoCoSimConfig. Got: {type(sim_config).__name__}")
+        self.robot = controller.robot
+        self.dt_s = controller.dt_s
+        self.sim = MuJoCoSim(
+            self.robot,
+            MuJoCoSimConfig(
+                time_step_s=self.dt_s,
+                gravity=sim_config.gravity,
+                kp=sim_config.kp,
+                kv=sim_config.kv,
+                armature=sim_config.armature,
+                gravity_compensation=sim_config.gravity_compensation,
+            ),
+        )
+        self._warm = config.warm_up_cycles == 0
+
+    @property
+    def cycles(self) -> int:
+        """Control cycles per episode: ``duration_s / dt`` rounded."""
+        return max(1, round(self.config.duration_s / self.dt_s))
+
+    def _warm_up(self, scene: Scene, q_start: np.ndarray) -> None:
+        """:meth:`Controller.warm_up` and ``warm_up_cycles`` cycles with an ideal robot, then reset (as
+        :class:`~ippo_ctrl.closed_loop.ClosedLoop` does: the first call compiles the filter's kernels)."""
+        ctrl = self.controller
+        ctrl.warm_up()
+        ctrl.reset()
+        ctrl.set_target(scene.target)
+        ctrl.set_obstacles(scene.obstacles)
+        q, qd = q_start.copy(), np.zeros(self.robot.nq)
+        for k in range(self.config.warm_up_cycles):
+            cmd = ctrl.step(RobotState(q, qd, k * self.dt_s))
+            q, qd = cmd.q, cmd.qd
+        ctrl.reset()
+        self._warm = True
+
+    def run(self, scene: Scene, seed: int | None = None, q_start: Sequence[float] = START_Q) -> EpisodeResult:
+        """One episode on ``scene`` (static obstacles) from ``q_start`` [rad]; the summary and its trace."""
+        ctrl, sim, cfg, dt = self.controller, self.sim, self.config, self.dt_s
+        n, nq = self.cycles, self.robot.nq
+        q0 = self.robot.check_q(np.asarray(q_start, dtype=float), "q_start")
+        if not self._warm:
+            self._warm_up(scene, q0)
+        ctrl.reset()
+        ctrl.set_target(scene.target)
+        ctrl.set_obstacles(scene.obstacles)
+        sim.reset_joints(q0)
+
+        q_log, qd_log, cmd_log = np.zeros((n, nq)), np.zeros((n, nq)), np.zeros((n, nq))
+        tcp, error, clearance = np.zeros((n, 3)), np.zeros(n), np.zeros(n)
+        gap, latency = np.zeros(n), np.zeros(n)
+        status: list[str] = []
+        stop_reason = ""
+        wall = time.perf_counter()
+        q, qd = sim.joint_states()
+        for k in range(n):
+            started = time.perf_counter()
+            cmd = ctrl.step(RobotState(q, qd, k * dt))
+            latency[k] = time.perf_counter() - started
+            sim.set_joint_targets(cmd.q, cmd.qd)
+            sim.step()
+            q, qd = sim.joint_states()
+            q_log[k], qd_log[k], cmd_log[k] = q, qd, cmd.q
+            tcp[k] = sim.tcp_position(q)
+            error[k] = float(np.linalg.norm(tcp[k] - scene.target))
+            clearance[k] = cmd.diagnostics.min_clearance_m
+            gap[k] = float(np.max(np.abs(q - cmd.q)))
+            status.append(cmd.status)
+            if cmd.diagnostics.reason and not stop_reason:
+                stop_reason = cmd.diagnostics.reason
+        centers = np.broadcast_to(
+            np.array([o.center for o in scene.obstacles]).reshape(1, len(scene.obstacles), 3),
+            (n, len(scene.obstacles), 3),
+        ).copy()
+        trace = Trace(
+            t_s=dt * np.arange(1, n + 1),
+            q=q_log,
+            qd=qd_log,
+            q_cmd=cmd_log,
+            tcp_m=tcp,
+            error_m=error,
+            clearance_m=clearance,
+            sim_obstacle_clearance_m=np.full(n, math.inf),
+            sim_table_clearance_m=np.full(n, math.inf),
+            contact=np.zeros(n, dtype=bool),
+            tracking_gap_rad=gap,
+            latency_s=latency,
+            status=np.array(status),
+            obstacle_centers=centers,
+        )
+        return summarize(
+            trace,
+            cfg.thresholds_mm,
+            ctrl.config.tracking_tolerance_rad,
+            seed=seed,
+            mode=ctrl.config.mode,
+            stop_reason=stop_reason,
+            wall_s=time.perf_counter() - wall,
+        )
+
+    def close(self) -> None:
+        """Release the simulation (idempotent)."""
+        self.sim.close()
+
+    def __enter__(self) -> MuJoCoClosedLoop:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
