@@ -42,7 +42,7 @@ import time
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import pinocchio as pin
@@ -347,29 +347,28 @@ def summarize(
     )
 
 
-class ClosedLoop:
-    """Runs a :class:`Controller` against a PyBullet arm, one physics step per control cycle.
+_Loop = TypeVar("_Loop", bound="SimLoop")
+
+
+class SimLoop:
+    """What a closed loop against any simulator shares: the controller, the episode settings, the episode
+    length, the warm-up before the first episode and the context manager. Subclasses set ``self.sim`` (with a
+    ``close()``) and implement ``run``.
 
     Args:
-        controller: The controller; its robot model is the URDF the simulation loads.
+        controller: The controller; its robot model is the one the simulation is built from.
         config: See :class:`ClosedLoopConfig`.
-
-    Owns one PyBullet client (headless); :meth:`close` or the context manager disconnects it.
     """
+
+    sim: Any
 
     def __init__(self, controller: Controller, config: ClosedLoopConfig | None = None) -> None:
         self.controller = controller
         self.config = config = ClosedLoopConfig() if config is None else config
         if not isinstance(config, ClosedLoopConfig):
             raise ConfigurationError(f"config must be a ClosedLoopConfig. Got: {type(config).__name__}")
-        self.robot = robot = controller.robot
+        self.robot = controller.robot
         self.dt_s = controller.dt_s
-        self.sim = PyBulletSim(
-            robot, config=SimConfig(time_step_s=self.dt_s, solver_iterations=config.solver_iterations)
-        )
-        # Forward kinematics of the measured state in Data of its own: the controller's stays untouched.
-        self._data = robot.model.createData()
-        self._tcp_id = robot.model.getFrameId(robot.tcp_frame)
         #: Time of the controller's first ``step`` in the warm-up [s] (``nan`` before it ran, or without one).
         self.first_step_s = math.nan
         self.warm_up_s = math.nan  # Controller.warm_up before the first episode [s]
@@ -396,6 +395,37 @@ class ClosedLoop:
             q, qd = cmd.q, cmd.qd
         ctrl.reset()
         self._warm = True
+
+    def close(self) -> None:
+        """Release the simulation (idempotent)."""
+        self.sim.close()
+
+    def __enter__(self: _Loop) -> _Loop:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class ClosedLoop(SimLoop):
+    """Runs a :class:`Controller` against a PyBullet arm, one physics step per control cycle.
+
+    Args:
+        controller: The controller; its robot model is the URDF the simulation loads.
+        config: See :class:`ClosedLoopConfig`.
+
+    Owns one PyBullet client (headless); :meth:`close` or the context manager disconnects it.
+    """
+
+    def __init__(self, controller: Controller, config: ClosedLoopConfig | None = None) -> None:
+        super().__init__(controller, config)
+        robot = self.robot
+        self.sim = PyBulletSim(
+            robot, config=SimConfig(time_step_s=self.dt_s, solver_iterations=self.config.solver_iterations)
+        )
+        # Forward kinematics of the measured state in Data of its own: the controller's stays untouched.
+        self._data = robot.model.createData()
+        self._tcp_id = robot.model.getFrameId(robot.tcp_frame)
 
     def _tcp(self, q: np.ndarray) -> np.ndarray:
         pin.forwardKinematics(self.robot.model, self._data, q)
@@ -504,13 +534,3 @@ class ClosedLoop:
             wall_s=time.perf_counter() - wall,
         )
         return dataclasses.replace(result, frames=tuple(frames)) if frames else result
-
-    def close(self) -> None:
-        """Disconnect the simulation (idempotent)."""
-        self.sim.close()
-
-    def __enter__(self) -> ClosedLoop:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

@@ -19,20 +19,21 @@ Only :mod:`ippo_ctrl.sim` imports mujoco; this module uses it through :class:`~i
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Sequence
 
 import numpy as np
 
-from ippo_ctrl.closed_loop import ClosedLoopConfig, EpisodeResult, Trace, summarize
+from ippo_ctrl.closed_loop import ClosedLoopConfig, EpisodeResult, SimLoop, Trace, summarize
 from ippo_ctrl.controller import Controller, RobotState
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.scene import START_Q, Scene
 from ippo_ctrl.sim import MuJoCoSim, MuJoCoSimConfig
 
 
-class MuJoCoClosedLoop:
+class MuJoCoClosedLoop(SimLoop):
     """Runs a :class:`Controller` against a MuJoCo arm, one 2 ms physics step per control cycle.
 
     Args:
@@ -48,47 +49,11 @@ class MuJoCoClosedLoop:
         config: ClosedLoopConfig | None = None,
         sim_config: MuJoCoSimConfig | None = None,
     ) -> None:
-        self.controller = controller
-        self.config = config = ClosedLoopConfig() if config is None else config
-        if not isinstance(config, ClosedLoopConfig):
-            raise ConfigurationError(f"config must be a ClosedLoopConfig. Got: {type(config).__name__}")
+        super().__init__(controller, config)
         sim_config = MuJoCoSimConfig() if sim_config is None else sim_config
         if not isinstance(sim_config, MuJoCoSimConfig):
             raise ConfigurationError(f"sim_config must be a MuJoCoSimConfig. Got: {type(sim_config).__name__}")
-        self.robot = controller.robot
-        self.dt_s = controller.dt_s
-        self.sim = MuJoCoSim(
-            self.robot,
-            MuJoCoSimConfig(
-                time_step_s=self.dt_s,
-                gravity=sim_config.gravity,
-                kp=sim_config.kp,
-                kv=sim_config.kv,
-                armature=sim_config.armature,
-                gravity_compensation=sim_config.gravity_compensation,
-            ),
-        )
-        self._warm = config.warm_up_cycles == 0
-
-    @property
-    def cycles(self) -> int:
-        """Control cycles per episode: ``duration_s / dt`` rounded."""
-        return max(1, round(self.config.duration_s / self.dt_s))
-
-    def _warm_up(self, scene: Scene, q_start: np.ndarray) -> None:
-        """:meth:`Controller.warm_up` and ``warm_up_cycles`` cycles with an ideal robot, then reset (as
-        :class:`~ippo_ctrl.closed_loop.ClosedLoop` does: the first call compiles the filter's kernels)."""
-        ctrl = self.controller
-        ctrl.warm_up()
-        ctrl.reset()
-        ctrl.set_target(scene.target)
-        ctrl.set_obstacles(scene.obstacles)
-        q, qd = q_start.copy(), np.zeros(self.robot.nq)
-        for k in range(self.config.warm_up_cycles):
-            cmd = ctrl.step(RobotState(q, qd, k * self.dt_s))
-            q, qd = cmd.q, cmd.qd
-        ctrl.reset()
-        self._warm = True
+        self.sim = MuJoCoSim(self.robot, dataclasses.replace(sim_config, time_step_s=self.dt_s))
 
     def run(self, scene: Scene, seed: int | None = None, q_start: Sequence[float] = START_Q) -> EpisodeResult:
         """One episode on ``scene`` (static obstacles) from ``q_start`` [rad]; the summary and its trace."""
@@ -153,13 +118,3 @@ class MuJoCoClosedLoop:
             stop_reason=stop_reason,
             wall_s=time.perf_counter() - wall,
         )
-
-    def close(self) -> None:
-        """Release the simulation (idempotent)."""
-        self.sim.close()
-
-    def __enter__(self) -> MuJoCoClosedLoop:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
