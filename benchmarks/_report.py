@@ -2,9 +2,31 @@
 
 from __future__ import annotations
 
+import os
+import platform
 import subprocess
 from pathlib import Path
 from typing import Any
+
+
+def load_average() -> list[float]:
+    """The 1, 5 and 15 minute load averages, rounded to 0.01."""
+    return [round(v, 2) for v in os.getloadavg()]
+
+
+def machine(cpu_model: bool = False) -> dict[str, Any]:
+    """Platform, Python, (with ``cpu_model`` the CPU's model name from /proc/cpuinfo,) CPU count, load average."""
+    out: dict[str, Any] = {"platform": platform.platform(), "python": platform.python_version()}
+    if cpu_model:
+        out["cpu"] = ""
+        try:
+            for line in Path("/proc/cpuinfo").read_text().splitlines():
+                if line.startswith("model name"):
+                    out["cpu"] = line.split(":", 1)[1].strip()
+                    break
+        except OSError:
+            pass
+    return {**out, "cpus": os.cpu_count(), "load_average_1_5_15": load_average()}
 
 
 def code_state() -> dict[str, Any]:

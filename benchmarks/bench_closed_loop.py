@@ -30,8 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import shlex
 import sys
 import time
@@ -40,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _report import code_state  # benchmarks/_report.py (this script's folder is on sys.path)
+from _report import code_state, load_average, machine  # benchmarks/_report.py (this script's folder is on sys.path)
 from tqdm import tqdm
 
 from ippo_ctrl.closed_loop import ClosedLoop, ClosedLoopConfig, EpisodeResult, first_success, scene_for_seed
@@ -55,15 +53,6 @@ TARGETS = {
     "hybrid": "share within 2 mm >= 99 % with zero contacts",
     "policy": "success at 50 mm >= the unfiltered policy's - 2 points, with zero contacts",
 }
-
-
-def _machine() -> dict[str, Any]:
-    return {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "cpus": os.cpu_count(),
-        "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
-    }
 
 
 def _reason_kind(reason: str) -> str:
@@ -192,7 +181,7 @@ class Report:
             "benchmark": "closed loop in PyBullet: Controller (hybrid, policy) vs the unfiltered policy (env)",
             "command": command,
             "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            "machine": _machine(),
+            "machine": machine(),
             "code": code_state(),
             "policy": POLICY,
             "seeds": [EVAL_SEED_BASE, EVAL_SEED_BASE + args.scenes - 1],
@@ -217,7 +206,7 @@ class Report:
         self.write()
 
     def write(self) -> None:
-        self.data["machine"]["load_average_1_5_15_now"] = [round(v, 2) for v in os.getloadavg()]
+        self.data["machine"]["load_average_1_5_15_now"] = load_average()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_suffix(".json.tmp")
         tmp.write_text(json.dumps(self.data, indent=1) + "\n")

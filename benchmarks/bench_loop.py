@@ -32,15 +32,12 @@ from __future__ import annotations
 import argparse
 import gc
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-from _report import code_state  # benchmarks/_report.py (this script's folder is on sys.path)
+from _report import code_state, load_average, machine  # benchmarks/_report.py (this script's folder is on sys.path)
 
 from ippo_ctrl.closed_loop import scene_for_seed
 from ippo_ctrl.controller import Controller, ControllerConfig
@@ -63,24 +60,6 @@ MOCK = MockConfig(
 )
 REACHED_M = 2e-3
 TARGET_CLEARANCE_M = 0.1
-
-
-def _machine() -> dict[str, Any]:
-    cpu = ""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "cpu": cpu,
-        "cpus": os.cpu_count(),
-        "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
-    }
 
 
 def target_sequence(seed: int, obstacles: tuple, count: int = 1000) -> list[np.ndarray]:
@@ -136,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-    machine = _machine()
+    before = machine(cpu_model=True)
     controller = Controller.from_pretrained(POLICY, config=ControllerConfig(mode="hybrid"))
     scene = scene_for_seed(args.seed, controller.robot)
     targets = [scene.target, *target_sequence(args.seed, scene.obstacles)]
@@ -187,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         "benchmark": "ControlLoop at 500 Hz in real time on MockBackend, full controller (hybrid, obstacle policy)",
         "command": " ".join(["python benchmarks/bench_loop.py", *(sys.argv[1:] if argv is None else argv)]),
         "started": started,
-        "machine": {**machine, "load_average_1_5_15_after": [round(v, 2) for v in os.getloadavg()]},
+        "machine": {**before, "load_average_1_5_15_after": load_average()},
         "code": code_state(),
         "config": {
             "duration_s": args.duration,

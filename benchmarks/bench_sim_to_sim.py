@@ -24,8 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import shlex
 import sys
 import time
@@ -33,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _report import code_state  # benchmarks/_report.py (this script's folder is on sys.path)
+from _report import code_state, machine  # benchmarks/_report.py (this script's folder is on sys.path)
 
 from ippo_ctrl.closed_loop import THRESHOLDS_MM, ClosedLoop, ClosedLoopConfig, EpisodeResult, scene_for_seed
 from ippo_ctrl.controller import Controller, ControllerConfig
@@ -45,15 +43,6 @@ POLICY = "ur5e_reach_obstacles"
 MODES = ("hybrid", "policy")
 #: Issue 7's acceptance: the hybrid controller's mean final-error gap between the simulators [mm].
 HYBRID_GAP_TARGET_MM = 0.5
-
-
-def _machine() -> dict[str, Any]:
-    return {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "cpus": os.cpu_count(),
-        "load_average_1_5_15": [round(v, 2) for v in os.getloadavg()],
-    }
 
 
 def _reached_share(results: list[EpisodeResult], threshold_mm: float) -> float:
@@ -125,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--scenes must be >= 1. Got: {args.scenes}")
     report: dict[str, Any] = {
         "command": shlex.join([Path(sys.executable).name, *sys.argv]),
-        "machine_before": _machine(),
+        "machine_before": machine(),
         "code": code_state(),
         "policy": POLICY,
         "scenes": args.scenes,
@@ -153,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         }
     if "policy" in report["modes"]:
         report.setdefault("acceptance", {})["policy_mean_abs_gap_mm"] = report["modes"]["policy"]["mean_abs_gap_mm"]
-    report["machine_after"] = _machine()
+    report["machine_after"] = machine()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2) + "\n")
     print(f"wrote {args.out}")
