@@ -23,8 +23,6 @@ script, so the fake ``servoJ`` moves the simulated arm to the commanded position
 
 from __future__ import annotations
 
-import random
-import socket
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -49,6 +47,7 @@ from ippo_ctrl.hardware import (
 )
 from ippo_ctrl.robot.model import JointLimits
 from ippo_ctrl.scene import START_Q
+from tests.hil_helpers import free_loopback_host
 
 POLICY = "ur5e_reach_obstacles"
 #: Slides along an obstacle at the 20 mm clearance (as in test_hardware_loop).
@@ -201,20 +200,6 @@ def test_lost_heartbeat_mid_motion_over_can(controller: Controller, scene, drive
 # -- UR over RTDE -----------------------------------------------------------------------------------------------
 
 
-def _free_loopback_host() -> str:
-    """A loopback address where TCP port 30004 is free (ur-rtde's receive interface cannot change the port)."""
-    rng = random.Random()
-    for _ in range(50):
-        host = f"127.{rng.randrange(1, 255)}.{rng.randrange(1, 255)}.{rng.randrange(2, 255)}"
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-            try:
-                probe.bind((host, 30004))
-            except OSError:
-                continue
-        return host
-    pytest.skip("no loopback address with port 30004 free")
-
-
 class LockstepClock(SimulatedClock):
     """A simulated clock whose waits also wait (in wall time) for ``fresh()``: one RTDE package a cycle."""
 
@@ -290,7 +275,7 @@ def test_emergency_stop_mid_motion_over_rtde(controller: Controller, scene) -> N
             return True
         return False
 
-    with URSimProcess(host=_free_loopback_host(), rtde_port=30004, dashboard_port=0, q0=tuple(START_Q)) as sim:
+    with URSimProcess(host=free_loopback_host(), rtde_port=30004, dashboard_port=0, q0=tuple(START_Q)) as sim:
         backend = RecordingURBackend(sim.host, receive_factory=make_rx, control_factory=make_control)
         backend.connect()
         wait_for(lambda: made["rx"].getTimestamp() > 0, what="the first RTDE package")

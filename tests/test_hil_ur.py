@@ -9,8 +9,6 @@ interface and always run.
 
 from __future__ import annotations
 
-import random
-import socket
 import subprocess
 import sys
 import time
@@ -31,6 +29,7 @@ from ippo_ctrl.hardware import (
     ServoConfig,
     URRTDEBackend,
 )
+from tests.hil_helpers import free_loopback_host
 
 Q0 = (0.1, -1.2, 1.3, -1.4, -1.5, 0.6)
 Q1 = (0.25, -1.0, 1.1, -1.6, -1.45, 0.7)
@@ -42,20 +41,6 @@ def _rtde_receive() -> Any:
     except ImportError as exc:
         pytest.skip(f"ur-rtde's rtde_receive cannot be imported ({exc}); pip install ur-rtde")
     return rtde_receive
-
-
-def _free_loopback_host() -> str:
-    """A loopback address where TCP port 30004 is free (ur-rtde's receive interface cannot change the port)."""
-    rng = random.Random()
-    for _ in range(50):
-        host = f"127.{rng.randrange(1, 255)}.{rng.randrange(1, 255)}.{rng.randrange(2, 255)}"
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-            try:
-                probe.bind((host, 30004))
-            except OSError:
-                continue
-        return host
-    pytest.skip("no loopback address with port 30004 free")
 
 
 def _wait_for(predicate: Callable[[], bool], timeout_s: float = 3.0) -> bool:
@@ -70,7 +55,7 @@ def _wait_for(predicate: Callable[[], bool], timeout_s: float = 3.0) -> bool:
 @pytest.fixture(scope="module")
 def sim_process() -> Iterator[URSimProcess]:
     _rtde_receive()
-    with URSimProcess(host=_free_loopback_host(), rtde_port=30004, dashboard_port=0, q0=Q0) as sim:
+    with URSimProcess(host=free_loopback_host(), rtde_port=30004, dashboard_port=0, q0=Q0) as sim:
         yield sim
 
 
