@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ippo_ctrl.controller import JointCommand, RobotState
+from ippo_ctrl.hardware.errors import BackendError
 
 #: Fault flags a backend may report in :attr:`BackendHealth.faults`.
 FAULT_FLAGS = ("connection_lost", "protective_stop", "stalled", "error")
@@ -107,6 +108,26 @@ class Backend(abc.ABC):
         """Zero the read/send/stop/error counters and forget the last error."""
         self._reads = self._stale_reads = self._sends = self._stops = self._errors = 0
         self._last_error = ""
+
+    def _fail(self, exc: Exception) -> Exception:
+        """Count ``exc`` as an error and keep its text for :meth:`health`; returns it, to be raised."""
+        self._errors += 1
+        self._last_error = f"{type(exc).__name__}: {exc}"
+        return exc
+
+    def _check_reseed(self, q: np.ndarray, seed_q: np.ndarray | None, tolerance_rad: float, who: str) -> None:
+        """The first command after a connect must start within ``tolerance_rad`` [rad] of the measured ``seed_q``
+        on every joint (``None``: not the first command); a :class:`BackendError`, counted, otherwise."""
+        if seed_q is None:
+            return
+        jump = float(np.max(np.abs(q - seed_q)))
+        if jump > tolerance_rad:
+            raise self._fail(
+                BackendError(
+                    f"{who}: the first command after connect is {jump:.4f} rad from the measured q "
+                    f"(> {tolerance_rad}); re-seed the trajectory from read_state()"
+                )
+            )
 
     def _health(self, connected: bool, faults: tuple[str, ...] = ()) -> BackendHealth:
         """A :class:`BackendHealth` from the counters, with the backend's own ``connected`` and ``faults``."""

@@ -157,13 +157,11 @@ class CANBackend(Backend):
 
     # -- bus I/O ---------------------------------------------------------------------------------------------
 
-    def _fail(self, exc: BackendError) -> BackendError:
-        self._errors += 1
-        self._last_error = f"{type(exc).__name__}: {exc}"
+    def _fail(self, exc: Exception) -> Exception:
         if isinstance(exc, ConnectionLostError):
             self._lost = True
             self._enabled = False
-        return exc
+        return super()._fail(exc)
 
     def _send_frame(self, cob: int, data: bytes) -> None:
         try:
@@ -379,14 +377,7 @@ class CANBackend(Backend):
         counts = np.round(q * self.counts_per_rad)
         if np.any(counts < c.INT32_MIN) or np.any(counts > c.INT32_MAX):
             raise self._fail(BackendError(f"CAN {self.channel}: command {q.tolist()} rad overflows int32 counts"))
-        if self._seed_q is not None:
-            jump = float(np.max(np.abs(q - self._seed_q)))
-            if jump > self.reseed_tolerance_rad:
-                msg = (
-                    f"CAN {self.channel}: the first command after connect is {jump:.4f} rad from the measured q "
-                    f"(> {self.reseed_tolerance_rad}); re-seed the trajectory from read_state()"
-                )
-                raise self._fail(BackendError(msg))
+        self._check_reseed(q, self._seed_q, self.reseed_tolerance_rad, f"CAN {self.channel}")
         self._pump()
         self._check(require_enabled=self._streaming)
         self._sync([c.CW_ENABLE_OPERATION] * n, counts.astype(np.int64))

@@ -210,11 +210,6 @@ class MockBackend(Backend):
                 return fault
         return None
 
-    def _fail(self, exc: Exception) -> Exception:
-        self._errors += 1
-        self._last_error = f"{type(exc).__name__}: {exc}"
-        return exc
-
     def _check_link(self, cycle: int) -> None:
         if not self._disconnected and self._active("disconnect", cycle) is not None:
             self._disconnected = True

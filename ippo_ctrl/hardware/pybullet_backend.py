@@ -97,11 +97,6 @@ class PyBulletBackend(Backend):
             sim.set_target(self._target)
         sim.set_obstacles(self._obstacles)
 
-    def _fail(self, exc: Exception) -> Exception:
-        self._errors += 1
-        self._last_error = f"{type(exc).__name__}: {exc}"
-        return exc
-
     # -- Backend ----------------------------------------------------------------------------------------------
 
     def connect(self) -> None:

@@ -189,13 +189,11 @@ class URRTDEBackend(Backend):
 
     # -- helpers ------------------------------------------------------------------------------------------------
 
-    def _fail(self, exc: BackendError) -> BackendError:
-        self._errors += 1
-        self._last_error = f"{type(exc).__name__}: {exc}"
+    def _fail(self, exc: Exception) -> Exception:
         if isinstance(exc, ConnectionLostError):
             self._lost = True
             self._connected = False
-        return exc
+        return super()._fail(exc)
 
     def _call(self, what: str, fn: Callable[..., Any], *args: object) -> Any:
         """Call a ur-rtde method; its RuntimeError (a socket error inside ur-rtde) means the link is lost."""
@@ -307,14 +305,7 @@ class URRTDEBackend(Backend):
             raise self._fail(BackendError(f"UR {self.host}: malformed command: {exc}")) from exc
         if q.shape != (N_JOINTS,) or not np.all(np.isfinite(q)):
             raise self._fail(BackendError(f"UR {self.host}: command must be 6 finite values [rad]. Got: {q.tolist()}"))
-        if self._seed_q is not None:
-            jump = float(np.max(np.abs(q - self._seed_q)))
-            if jump > self.reseed_tolerance_rad:
-                msg = (
-                    f"UR {self.host}: the first command after connect is {jump:.4f} rad from the measured q "
-                    f"(> {self.reseed_tolerance_rad}); re-seed the trajectory from read_state()"
-                )
-                raise self._fail(BackendError(msg))
+        self._check_reseed(q, self._seed_q, self.reseed_tolerance_rad, f"UR {self.host}")
         s = self.servo
         args = (q.tolist(), s.speed_rad_s, s.acceleration_rad_s2, s.time_s, s.lookahead_time_s, s.gain)
         if not self._call("servoJ", self._ctrl.servoJ, *args):
