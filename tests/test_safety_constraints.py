@@ -20,10 +20,10 @@ from ippo_ctrl.safety import (
     table_clearance,
     velocity_limit,
 )
-from ippo_ctrl.safety._jacobians import compute_jacobians, distance_gradient, point_jacobian
 from ippo_ctrl.safety._pair_rows import DamperParams, damper_rows
 from ippo_ctrl.scene import START_Q
 from ippo_ctrl.shapes import Sphere
+from tests.jacobian_oracle import compute_jacobians, distance_gradient, point_jacobian
 
 DT = 0.002
 ROBOT = RobotModel.from_name("ur5e")
