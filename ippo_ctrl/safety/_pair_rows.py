@@ -91,10 +91,10 @@ def damper_rows(
     robot: RobotModel,
     near: NearSet,
     qd: np.ndarray,
-    clearance_m: float | np.ndarray,
+    clearance_m: float,
     params: DamperParams,
     other_velocity: np.ndarray | None = None,
-    relative: bool | slice = False,
+    relative: bool = False,
 ) -> Constraint:
     """One or two rows per pair: the damper row and, with a lead time, its jerk-aware twin.
 
@@ -109,9 +109,9 @@ def damper_rows(
       approach's deceleration build up only gradually; this row starts the braking ``t_l`` early, so the
       damper row never has to change the speed faster than the jerk limit allows.
 
-    ``clearance_m`` [m] is one value or one per pair; ``other_velocity`` (k, 3) [m/s] is the velocity ``v_b``
-    of each pair's other shape (moving obstacles); ``relative`` subtracts the other capsule's Jacobian (self
-    pairs): for every pair (``True``) or for the pairs of a slice. The frame Jacobians are those of the last
+    ``clearance_m`` [m] is the pairs' clearance; ``other_velocity`` (k, 3) [m/s] is the velocity ``v_b`` of
+    each pair's other shape (moving obstacles); ``relative`` subtracts the other capsule's Jacobian (self
+    pairs). The frame Jacobians are those of the last
     ``computeJointJacobians`` at the command (``CollisionModel.near_set(..., jacobians=True)``).
 
     Since ``v_max(d) <= (d - d_s) / tau`` and ``tau >= dt``, the next cycle never crosses the clearance
@@ -124,11 +124,8 @@ def damper_rows(
     # Every row at once: Python touches the pairs only through the arrays of the NearSet.
     normals, unusable = unit_normals(near)
     g = _gradients(robot, near.frame, near.point_robot, normals)
-    if relative is True:
+    if relative:
         g -= _gradients(robot, near.other_frame, near.point_other, normals)
-    elif isinstance(relative, slice) and relative.stop > relative.start:
-        cut = relative
-        g[cut] -= _gradients(robot, near.other_frame[cut], near.point_other[cut], normals[cut])
     distance = near.distance
     shift = np.einsum("ij,ij->i", normals, other_velocity) if other_velocity is not None else 0.0
     decel = params.decel_fraction * (np.abs(g) @ params.joint_accel)
