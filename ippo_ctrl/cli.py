@@ -139,6 +139,33 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from ippo_ctrl.experiments import report
+    from ippo_ctrl.experiments.grid import load_grid
+    from ippo_ctrl.experiments.sweep import aggregate, pending_runs, run_sweep
+
+    grid = load_grid(args.grid)
+    todo = pending_runs(grid)
+    total = len(grid.runs())
+    print(f"{args.grid}: {total} runs, {total - len(todo)} finished, {len(todo)} to run; results in {grid.out}")
+    if args.dry_run:
+        for spec in todo:
+            print(f"  {spec.run_id}")
+        return 0
+    if args.report_only:
+        data = aggregate(grid)
+    else:
+        data = run_sweep(grid, address=args.address, num_cpus=args.num_cpus, progress=not args.no_progress)
+    failed = len(data["failures"])
+    print(f"finished {data['finished']} of {data['cells']}; {failed} failed; wrote {grid.out / 'results.json'}")
+    for run_id, reason in data["failures"].items():
+        print(f"  FAILED {run_id}: {reason}")
+    if args.plot:
+        for path in report.write_report(data, grid.figures):
+            print(f"wrote {path}")
+    return 1 if data["failures"] else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ippo-ctrl", description="Safe learned reaching for the UR5e.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -201,6 +228,23 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", type=Path, default=None, help="output folder (default: the policy folder)")
     ev.add_argument("--plot", action="store_true", help="also write eval.png")
     ev.set_defaults(func=_cmd_eval)
+
+    sweep = sub.add_parser(
+        "sweep",
+        help="run a grid of (method, task, seed, budget) on Ray; resumable; one results JSON, figures",
+        description="Run every unfinished run of the grid file (see ippo_ctrl/experiments/grid.py for its keys) "
+        "as Ray tasks of one CPU each, on a local Ray instance or a cluster (--address). Finished runs (their "
+        "result.json exists) are never redone, so a killed sweep is resumed by running it again. Writes "
+        "results.json to the grid's out folder after every run; --plot adds the figures and the table.",
+    )
+    sweep.add_argument("grid", type=Path, help="grid file, e.g. experiments/paper_grid.toml")
+    sweep.add_argument("--address", default=None, help="Ray cluster ('auto', 'ray://host:10001'); default: local")
+    sweep.add_argument("--num-cpus", dest="num_cpus", type=_positive_int, default=None, help="local CPUs (all)")
+    sweep.add_argument("--plot", action="store_true", help="write the figures and the comparison table")
+    sweep.add_argument("--report-only", action="store_true", help="aggregate (and plot) what finished; run nothing")
+    sweep.add_argument("--dry-run", action="store_true", help="list the runs still to do and exit")
+    sweep.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sweep.set_defaults(func=_cmd_sweep)
     return parser
 
 

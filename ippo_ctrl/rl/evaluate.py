@@ -20,17 +20,26 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from ippo_ctrl.exceptions import ConfigurationError
-from ippo_ctrl.rl.policy import Policy
 
 #: The paper's 20 thresholds [mm]: 5, 10, ..., 100.
 THRESHOLDS_MM = tuple(float(t) for t in np.linspace(5.0, 100.0, 20))
 #: First evaluation seed. Training resets use seeds below 2**31 (``ippo_ctrl.rl.trainer._reset_seeds``).
 EVAL_SEED_BASE = 2**31 + 12_345
+
+
+class Evaluable(Protocol):
+    """What the protocol needs of a policy: our :class:`Policy`, or a baseline's adapter."""
+
+    env_id: str
+    env_kwargs: dict[str, Any]
+    observation_size: int
+
+    def act(self, obs: np.ndarray) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -58,7 +67,7 @@ class EvalConfig:
             raise ConfigurationError(f"EvalConfig.thresholds_mm must be positive. Got: {self.thresholds_mm}")
 
 
-def run_episodes(policy: Policy, config: EvalConfig) -> list[dict[str, Any]]:
+def run_episodes(policy: Evaluable, config: EvalConfig) -> list[dict[str, Any]]:
     """Roll the deterministic policy out; per episode the error trace [m] and the step of the first collision."""
     import gymnasium as gym
 
@@ -174,7 +183,7 @@ def plot(result: dict[str, Any], episodes: list[dict[str, Any]], path: Path, tit
 
 
 def evaluate(
-    policy: Policy, config: EvalConfig = EvalConfig(), out: Path | None = None, plot_name: str | None = None
+    policy: Evaluable, config: EvalConfig = EvalConfig(), out: Path | None = None, plot_name: str | None = None
 ) -> dict[str, Any]:
     """Run the protocol; with ``out`` write ``eval.json`` (and ``eval.png`` when ``plot_name`` is given)."""
     start = time.perf_counter()

@@ -1,0 +1,1 @@
+"""Experiments over the library: grids of training runs on Ray, baselines, reports."""
