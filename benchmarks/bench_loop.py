@@ -1,4 +1,4 @@
-"""The 500 Hz ControlLoop in real time on MockBackend with the full controller: deadlines, jitter, latency.
+"""The 500 Hz ControlLoop in real time on MockBackend (or over RTDE) with the full controller: deadlines, jitter.
 
 Setup: ``Controller.from_pretrained("ur5e_reach_obstacles", ControllerConfig(mode="hybrid"))`` (the shipped
 obstacle policy, three obstacles, the safety filter and Ruckig every cycle) in
@@ -17,6 +17,16 @@ With ``--gc freeze`` (default) the garbage collector's existing objects are froz
 (``gc.freeze()``), so a collection during the run only walks what the run allocated; ``--gc default`` leaves
 it alone, ``--gc off`` disables it for the run.
 
+``--backend rtde`` runs the same benchmark over the hil RTDE path instead of the mock: the simulated UR controller
+``hil.ur_sim.URSimProcess`` in a child process on a free loopback address (RTDE 30004, dashboard 29999, script
+port 30003), and ``URRTDEBackend(host, control=True)``: the unmodified ur-rtde 1.6.5 receive and control
+interfaces over TCP, the control interface's URScript emulated by the simulator, servoJ with the backend's
+default ``ServoConfig`` (t 2 ms, lookahead 0.1 s, gain 300). The loop's stale-state watchdog gets 50 cycles
+(100 ms) there instead of 5 (the simulator's 500 Hz sender is a Python thread on the same 2 cores); the stale
+states are counted either way. Written to ``benchmarks/results/loop_rtde.json``, with what the simulated
+controller saw (servoJ targets received, peak joint speed, safety status at the end, and how far its own
+package schedule fell behind).
+
 Reported (``benchmarks/results/loop.json``): missed deadlines (a command sent after its cycle's end) and
 skipped periods, cycle jitter (wake-up lateness against the absolute deadline) p50/p99/max, cycle time
 (read + step + send), ``Controller.step`` latency, the slowest cycles, targets reached, the machine and its
@@ -25,6 +35,7 @@ shared: compare only numbers measured in one run.
 
     python benchmarks/bench_loop.py                 # 60 s
     python benchmarks/bench_loop.py --duration 10   # a check
+    python benchmarks/bench_loop.py --backend rtde  # 60 s over the hil RTDE path -> results/loop_rtde.json
 """
 
 from __future__ import annotations
@@ -32,16 +43,31 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import random
+import socket
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from _report import code_state, load_average, machine  # benchmarks/_report.py (this script's folder is on sys.path)
 
 from ippo_ctrl.closed_loop import scene_for_seed
 from ippo_ctrl.controller import Controller, ControllerConfig
-from ippo_ctrl.hardware import ControlLoop, LoopConfig, LoopCycle, MockBackend, MockConfig, RealClock, SimulatedClock
+from ippo_ctrl.hardware import (
+    Backend,
+    ControlLoop,
+    LoopConfig,
+    LoopCycle,
+    MockBackend,
+    MockConfig,
+    RealClock,
+    SimulatedClock,
+    URRTDEBackend,
+)
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.scene import START_Q, Workspace
 
@@ -60,6 +86,55 @@ MOCK = MockConfig(
 )
 REACHED_M = 2e-3
 TARGET_CLEARANCE_M = 0.1
+#: The ports ur-rtde dials (fixed): RTDE, dashboard, script.
+UR_RTDE_PORTS = (30004, 29999, 30003)
+#: Stale-state watchdog of the loop over RTDE [cycles] (see the module docs).
+RTDE_MAX_STALE_CYCLES = 50
+
+
+def free_loopback_host(ports: tuple[int, ...] = UR_RTDE_PORTS) -> str:
+    """127.0.0.1 if every port in ``ports`` is free there, else a random 127.x.y.z where they are."""
+    rng = random.Random()
+    candidates = ["127.0.0.1"] + [f"127.{rng.randrange(1, 255)}.{rng.randrange(1, 255)}.2" for _ in range(50)]
+    for host in candidates:
+        free = True
+        for port in ports:
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+                try:
+                    probe.bind((host, port))
+                except OSError:
+                    free = False
+                    break
+        if free:
+            return host
+    raise RuntimeError(f"no loopback address with ports {ports} free")
+
+
+@contextmanager
+def rtde_backend(sim_info: dict[str, Any]) -> Iterator[Backend]:
+    """The hil RTDE path: the simulated controller in a child process and URRTDEBackend(control=True) against it;
+    fills ``sim_info`` with what the simulator saw when the run is over."""
+    from hil.ur_sim import URSimProcess, servo_time_constant  # only this backend needs the rig
+
+    host = free_loopback_host()
+    with URSimProcess(host=host, q0=tuple(START_Q)) as sim:
+        backend = URRTDEBackend(host, control=True)
+        try:
+            yield backend
+        finally:
+            backend.close()
+            status = sim.program_status()
+            servo = backend.servo
+            sim_info.update(
+                host=host,
+                servo_config={"t_s": servo.time_s, "lookahead_time_s": servo.lookahead_time_s, "gain": servo.gain},
+                servo_time_constant_s=servo_time_constant(servo.lookahead_time_s, servo.gain),
+                servoj_targets_received=status["commands_total"].get(11, 0),  # type: ignore[index, union-attr]
+                scripts_received=status["scripts_received"],  # type: ignore[index]
+                peak_joint_speed_rad_s=round(float(sim.peak_joint_speed()), 4),  # type: ignore[arg-type]
+                safety_status_bits_at_end=sim.safety_status_bits(),
+                simulator_max_output_delay_ms=round(1e3 * float(sim.max_output_delay_s()), 3),  # type: ignore[arg-type]
+            )
 
 
 def target_sequence(seed: int, obstacles: tuple, count: int = 1000) -> list[np.ndarray]:
@@ -111,8 +186,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--spin-us", type=float, default=300.0, help="spin this long before each deadline [us]")
     parser.add_argument("--gc", choices=("freeze", "default", "off"), default="freeze", help="garbage collector")
     parser.add_argument("--target-timeout", type=float, default=8.0, help="next target after this long [s]")
-    parser.add_argument("--out", type=Path, default=RESULTS / "loop.json")
+    parser.add_argument("--backend", choices=("mock", "rtde"), default="mock", help="MockBackend or the hil RTDE path")
+    parser.add_argument("--out", type=Path, default=None, help="results/loop.json (mock), results/loop_rtde.json")
     args = parser.parse_args(argv)
+    out = args.out if args.out is not None else RESULTS / ("loop_rtde.json" if args.backend == "rtde" else "loop.json")
 
     started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     before = machine(cpu_model=True)
@@ -132,7 +209,9 @@ def main(argv: list[str] | None = None) -> int:
     retarget = Retargeter(controller, targets, args.target_timeout)
     clock = RealClock(spin_s=args.spin_us * 1e-6)
     # A long run must not end on a burst of misses: count them all, end only on a real fault.
-    config = LoopConfig(max_missed_in_row=1000)
+    rtde = args.backend == "rtde"
+    config = LoopConfig(max_missed_in_row=1000, max_stale_cycles=RTDE_MAX_STALE_CYCLES if rtde else 5)
+    sim_info: dict[str, Any] = {}
     gc_was_enabled = gc.isenabled()
     if args.gc == "freeze":
         gc.collect()
@@ -142,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
         gc.disable()
     gc_before = [s["collections"] for s in gc.get_stats()]
     try:
-        with MockBackend(START_Q, MOCK) as backend:
+        with rtde_backend(sim_info) if rtde else MockBackend(START_Q, MOCK) as backend:
             loop = ControlLoop(controller, backend, rate_hz=500, config=config, clock=clock)
             result = loop.run(duration_s=args.duration, until=retarget)
             series = loop.series()
@@ -162,8 +241,13 @@ def main(argv: list[str] | None = None) -> int:
         "missed_deadlines_percent": summary["missed_deadlines_percent"],
         "jitter_p99_us": summary["jitter_us"]["p99"],
     }
+    where = (
+        "over the hil RTDE path (URRTDEBackend(control=True), ur-rtde 1.6.5, hil.ur_sim in a child process)"
+        if rtde
+        else "on MockBackend"
+    )
     row = {
-        "benchmark": "ControlLoop at 500 Hz in real time on MockBackend, full controller (hybrid, obstacle policy)",
+        "benchmark": f"ControlLoop at 500 Hz in real time {where}, full controller (hybrid, obstacle policy)",
         "command": " ".join(["python benchmarks/bench_loop.py", *(sys.argv[1:] if argv is None else argv)]),
         "started": started,
         "machine": {**before, "load_average_1_5_15_after": load_average()},
@@ -177,7 +261,9 @@ def main(argv: list[str] | None = None) -> int:
             "obstacles": len(scene.obstacles),
             "clock": f"RealClock(spin_s={args.spin_us * 1e-6:g})",
             "gc": args.gc,
+            "backend": args.backend,
             "loop_config": {"max_stale_cycles": config.max_stale_cycles, "max_missed_in_row": config.max_missed_in_row},
+            **({"rtde": sim_info} if rtde else {}),
             "mock": {
                 "time_constant_s": MOCK.time_constant_s,
                 "command_delay_cycles": MOCK.command_delay_cycles,
@@ -215,11 +301,13 @@ def main(argv: list[str] | None = None) -> int:
         },
         "warm_up": {"wall_s": round(warm_s, 3), "outcome": warm.outcome, "loop_warm_up_s": round(loop.warm_up_s, 4)},
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(row, indent=1) + "\n")
+    if rtde:
+        del row["config"]["mock"]  # type: ignore[attr-defined]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(row, indent=1) + "\n")
     print(json.dumps({"measured": measured, "meets_targets": row["meets_targets"], "work": row["work"]}, indent=1))
     print(f"outcome {result.outcome}: {result.reason}; stats {json.dumps(summary)}")
-    print(f"wrote {args.out}")
+    print(f"wrote {out}")
     return 0 if result.ok else 1
 
 

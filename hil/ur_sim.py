@@ -1,7 +1,9 @@
-"""A simulated UR e-Series controller on loopback: RTDE (30004) and a minimal dashboard (29999).
+"""A simulated UR e-Series controller on loopback: RTDE (30004), a minimal dashboard (29999) and the script port
+(30003), on which ur-rtde's control script is accepted and emulated.
 
-It speaks enough of RTDE protocol version 2 that the unmodified ``rtde_receive.RTDEReceiveInterface`` of
-``ur-rtde`` connects, negotiates, sets up its output recipe, starts, and receives data packages:
+It speaks enough of RTDE protocol version 2 that the unmodified ``ur-rtde`` 1.6.5 interfaces connect:
+``rtde_receive.RTDEReceiveInterface`` and ``rtde_control.RTDEControlInterface`` (which uploads its URScript and
+drives the arm through RTDE registers):
 
 * header: big-endian ``uint16 size`` (header included) + ``uint8 type``;
 * ``'V'`` request protocol version (``uint16``) -> ``'V'`` ``uint8 accepted`` (versions 1 and 2);
@@ -10,41 +12,59 @@ It speaks enough of RTDE protocol version 2 that the unmodified ``rtde_receive.R
   + comma-separated types, each field answered with its real RTDE type (:data:`RTDE_OUTPUT_TYPES`, and the
   ``*_register_N`` patterns), ``NOT_FOUND`` for names the controller does not know (as a real one does);
 * ``'I'`` setup inputs -> ``'I'`` ``uint8 recipe id`` + types (values sent in ``'U'`` packages are kept in
-  :attr:`URSimulator.inputs`);
+  :attr:`URSimulator.inputs`); recipe ids count from 1 per connection, separately for inputs and outputs
+  (ur-rtde's control interface sends its input packages with ids 1-19 fixed);
 * ``'S'`` start / ``'P'`` pause -> ``uint8 accepted``; after a start, ``'U'`` output packages (``uint8 recipe id``
   + the fields, big-endian) at the recipe's frequency (at most :attr:`URSimulator.max_frequency_hz`).
 
+The script port: URScript text is read until a complete top-level program (``def name():`` ... ``end``) has
+arrived, which then replaces the running program (:meth:`URSimulator.run_program`; the text is kept in
+:attr:`URSimulator.last_script`). URScript is not interpreted: ur-rtde's ``rtde_control`` program is recognised
+by its name and emulated by :class:`ControlScript` (the register handshake, servoJ, speedJ, servoStop,
+speedStop, stopJ/stopL, setWatchdog and its watchdog, stopScript, and a few commands without motion); any other
+program is kept but not run. While a program runs, ``robot_status_bits`` has bit 1 (program running) and
+``runtime_state`` is PLAYING (2); the dashboard's ``running``/``programState`` agree, and its ``stop`` ends it.
+
 The arm: joint positions and velocities come from a :class:`StateSource` sampled at the package's timestamp
-(the controller's uptime [s] since :meth:`URSimulator.start`). The default :class:`IntegratorSource` holds the
-arm at rest at ``q0`` and integrates a constant velocity set with :meth:`URSimulator.set_state`. ``target_q``/
-``target_qd`` mirror the actual ones; Cartesian fields, currents and the like are zeros.
+(the controller's uptime [s] since :meth:`URSimulator.start`). The default :class:`ServoArm` starts at rest at
+``q0``, moves at constant velocity after :meth:`URSimulator.set_state`, and is moved by the emulated script
+(servo tracking with a first-order lag, speed ramps, decelerating stops; joint speed limit checked: a violation
+is a protective stop). ``target_q``/``target_qd`` mirror the actual ones; Cartesian fields, currents and the
+like are zeros.
 
 Fault injection (thread-safe, takes effect at the next package):
 
 * :meth:`~URSimulator.protective_stop`, :meth:`~URSimulator.emergency_stop`, :meth:`~URSimulator.clear_faults`,
   or any :meth:`~URSimulator.set_safety_status_bits` (bit numbers in :data:`SAFETY_BIT`); the arm is held
-  where it is while stopped; ``safety_mode``/``safety_status``/``robot_mode``/``runtime_state`` follow;
-* :meth:`~URSimulator.stall`: stop sending output packages while the sockets stay open;
+  where it is while stopped and the running program is aborted (a new one is refused until the stop is
+  cleared); ``safety_mode``/``safety_status``/``robot_mode``/``runtime_state`` follow;
+* :meth:`~URSimulator.stall`: stop sending output packages while the sockets stay open (inputs are still
+  processed, the program keeps running);
 * :meth:`~URSimulator.drop_connections`: close every client socket now; ``refuse=True`` also closes every
-  new connection as soon as it is accepted (until :meth:`~URSimulator.accept_connections`).
+  new connection as soon as it is accepted (until :meth:`~URSimulator.accept_connections`). The program keeps
+  running (as on a UR; an RTDE watchdog set with setWatchdog stops it), so the arm comes to rest on the last
+  servo target.
 
 The dashboard answers ``robotmode``, ``safetystatus``, ``safetymode``, ``programState``, ``running``,
-``is in remote control``, ``PolyscopeVersion``, ``unlock protective stop`` (clears a protective stop, as on
-a real robot), ``close safety popup``, ``power on``/``brake release``/``power off``, ``stop``, ``quit``;
-anything else gets ``could not understand: '...'``.
+``is in remote control``, ``PolyscopeVersion``, ``get serial number``, ``get robot model``, ``unlock protective
+stop`` (clears a protective stop, as on a real robot), ``close safety popup``, ``popup ...``, ``close popup``,
+``power on``/``brake release``/``power off``, ``stop``, ``quit``; anything else gets ``could not understand:
+'...'``.
 
-Not simulated: the control interface's script (URScript is not interpreted; see ``hil/README.md``), the
-primary/secondary/real-time interfaces (30001-30003), the RTDE watchdog, the ~10 s disconnect of a client
-that does not read.
+Not simulated: URScript itself (only ur-rtde's control script, emulated), the primary/secondary interfaces
+(30001/30002) and the real-time state stream of 30003 (nothing is sent back on the script port), the ~10 s
+disconnect of a client that does not read. ``hil/README.md`` lists precisely what the emulation covers.
 
-In-process use with ``ur-rtde``: its constructors and blocking calls hold the GIL (they are pybind11 calls that
-do not release it), so an :class:`URSimulator` in the same process never gets to answer and the client hangs.
-Run it in a child process with :class:`URSimProcess` (same fault-injection methods, over a pipe), or as
-``python -m hil.ur_sim``. ``ur-rtde`` 1.6.5's ``RTDEReceiveInterface`` always connects to port 30004; to run
-several simulators side by side, give each its own loopback address (any of 127.0.0.0/8 on Linux).
+In-process use with ``ur-rtde``: its constructors hold the GIL (they are pybind11 calls that do not release
+it), so an :class:`URSimulator` in the same process never gets to answer and the client hangs. Run it in a
+child process with :class:`URSimProcess` (same fault-injection methods, over a pipe), or as ``python -m
+hil.ur_sim``. ``ur-rtde`` 1.6.5 dials fixed ports (RTDE 30004, dashboard 29999, script 30003); to run several
+simulators side by side, give each its own loopback address (any of 127.0.0.0/8 on Linux).
 
 Threading: one thread accepts per port; each RTDE client gets a reader thread and, once started, a sender
-thread; each dashboard client a thread. All threads are daemons and end on :meth:`URSimulator.close`.
+thread; each dashboard and script-port client a thread; one controller thread runs every 2 ms (the arm's
+speed check, the script's blocking commands and watchdog). All threads are daemons and end on
+:meth:`URSimulator.close`.
 """
 
 from __future__ import annotations
@@ -204,6 +224,12 @@ def rtde_type(name: str) -> str | None:
     return RTDE_OUTPUT_TYPES.get(name)
 
 
+def _width(rtde: str) -> int:
+    """How many values a field of RTDE type ``rtde`` has (6 for ``VECTOR6D``, 1 for ``DOUBLE``)."""
+    fmt = TYPE_FORMATS[rtde]
+    return int(fmt[:-1]) if len(fmt) > 1 else 1
+
+
 def _zero(rtde: str) -> object:
     fmt = TYPE_FORMATS[rtde]
     n = int(fmt[:-1]) if len(fmt) > 1 else 1
@@ -242,7 +268,10 @@ SAFETY_EMERGENCY_STOP = (
 ROBOT_MODE_RUNNING = 7
 JOINT_MODE_RUNNING = 253
 RUNTIME_STATE_STOPPED = 1
+RUNTIME_STATE_PLAYING = 2
+#: ``robot_status_bits``: bit 0 power on, bit 1 program running.
 ROBOT_STATUS_POWER_ON = 1
+ROBOT_STATUS_PROGRAM_RUNNING = 2
 
 
 def _safety_mode(bits: int) -> int:
@@ -298,6 +327,474 @@ def _vector6(values: Iterable[float], what: str) -> np.ndarray:
     return v
 
 
+# -- the arm as the control script drives it ---------------------------------------------------------------------
+
+#: The controller's cycle [s] (e-Series: 500 Hz); the servo, speed and stop dynamics are stepped at it.
+CONTROL_PERIOD_S = 0.002
+#: UR5e joint speed limit [rad/s] on every joint (180 deg/s).
+JOINT_SPEED_LIMIT_RAD_S = math.pi
+#: How far [rad/s] past the limit a commanded joint speed may go before it is a protective stop (UR's joint-speed
+#: safety tolerance, 1.15 deg/s).
+JOINT_SPEED_TOLERANCE_RAD_S = math.radians(1.15)
+#: Deceleration [rad/s^2] of the leading joint when a program ends or is stopped while the arm moves.
+PROGRAM_STOP_DECELERATION_RAD_S2 = 4.0
+
+
+def servo_time_constant(lookahead_time_s: float, gain: float) -> float:
+    """The first-order lag [s] with which :class:`ServoArm` tracks a ``servoj`` reference: ``lookahead / (0.03
+    gain)``, i.e. ``1 / gain`` at the shortest lookahead (0.03 s) and proportionally longer with more lookahead
+    (0.1 s, 300: 11 ms; 0.03 s, 2000: 0.5 ms; 0.2 s, 100: 67 ms). A model, not identified on a real UR."""
+    return lookahead_time_s / (0.03 * gain)
+
+
+class ServoArm:
+    """The simulated arm, moved by the emulated control script (and by :meth:`set_state` for tests).
+
+    Modes (see ``hil/README.md`` for what this models and what it does not):
+
+    * ``free``: constant velocity, exact (``q = q_s + qd_s (t - t_s)``), what :meth:`set_state` sets; at rest
+      by default. No speed limit is checked (a test may inject any state).
+    * ``servo`` (:meth:`servo`, ``servoj``): every streamed target is reached over its time ``t``: the
+      *reference* moves linearly from where it was to the new target during ``t`` and then holds (a target
+      that comes late makes the arm slow down, as on a UR); the arm follows the reference with a first-order
+      lag of :func:`servo_time_constant` ``(lookahead_time, gain)``, stepped every :data:`CONTROL_PERIOD_S`.
+      Without new targets the arm comes to rest at the last one.
+    * ``speed`` (:meth:`speed`, ``speedj``): each joint's velocity ramps linearly to its target, the leading
+      joint at the given acceleration, the others scaled so all arrive together.
+    * ``stop`` (:meth:`stop`, ``stopj``/``stopl``/``servoStop``/``speedStop``): every joint decelerates
+      linearly to rest, the leading one at the given deceleration, all arriving together; exact.
+
+    In the commanded modes (servo, speed) the joint speed is checked against ``speed_limit_rad_s`` plus
+    :data:`JOINT_SPEED_TOLERANCE_RAD_S`: the first step beyond it is recorded in :attr:`violation` (the
+    simulator turns it into a protective stop).
+    :attr:`peak_speed_rad_s` keeps the largest joint speed of the commanded modes.
+
+    Args:
+        q0: Start joint positions [rad], shape (6,) (at rest).
+        period_s: Step of the servo and speed dynamics [s].
+        speed_limit_rad_s: Joint speed limit [rad/s] of the commanded modes.
+    """
+
+    def __init__(
+        self,
+        q0: Iterable[float],
+        period_s: float = CONTROL_PERIOD_S,
+        speed_limit_rad_s: float = JOINT_SPEED_LIMIT_RAD_S,
+    ) -> None:
+        self._lock = threading.RLock()
+        self.period_s = float(period_s)
+        self.speed_limit_rad_s = float(speed_limit_rad_s)
+        q = np.array(list(q0), dtype=float)
+        self._q, self._qd, self._t = q, np.zeros_like(q), 0.0
+        self.mode = "free"
+        self._ref_from = self._ref_to = q.copy()
+        self._ref_t0, self._ref_duration, self._tau = 0.0, self.period_s, self.period_s
+        self._speed_target = np.zeros_like(q)
+        self._speed_rate = np.zeros_like(q)
+        self._stop_q0, self._stop_qd0, self._stop_t0, self._stop_duration = q.copy(), np.zeros_like(q), 0.0, 0.0
+        #: Largest joint speed [rad/s] reached in the servo and speed modes.
+        self.peak_speed_rad_s = 0.0
+        #: The first speed-limit violation of a commanded mode ('' if none), e.g. ``"joint 2 at 3.3 rad/s"``.
+        self.violation = ""
+
+    # -- StateSource --------------------------------------------------------------------------------------------
+
+    def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Joint positions [rad] and velocities [rad/s] at controller time ``t_s`` [s] (in the stepped modes,
+        at the last step at or before it)."""
+        with self._lock:
+            self._advance(t_s)
+            if self.mode == "free" and np.any(self._qd):
+                return self._q + self._qd * (t_s - self._t), self._qd.copy()
+            return self._q.copy(), self._qd.copy()
+
+    def set_state(self, q: np.ndarray, qd: np.ndarray, t_s: float) -> None:
+        """From ``t_s`` [s] on, move freely at constant velocity ``qd`` [rad/s] from ``q`` [rad] (any commanded
+        motion is dropped)."""
+        with self._lock:
+            self._q, self._qd, self._t = np.array(q, dtype=float), np.array(qd, dtype=float), float(t_s)
+            self.mode = "free"
+
+    # -- commands (each takes effect at controller time now_s) ---------------------------------------------------
+
+    def servo(self, target: np.ndarray, time_s: float, lookahead_time_s: float, gain: float, now_s: float) -> None:
+        """Stream one ``servoj`` target [rad]: reached over ``time_s`` [s], tracked with the lag of
+        :func:`servo_time_constant` (see the class docs)."""
+        with self._lock:
+            self._advance(now_s)
+            self._anchor(now_s)
+            if self.mode == "servo":
+                start = self._reference(self._t)
+            else:
+                start = self._q.copy()
+                self.mode = "servo"
+            self._ref_from, self._ref_to = start, np.array(target, dtype=float)
+            self._ref_t0, self._ref_duration = self._t, max(float(time_s), self.period_s)
+            self._tau = servo_time_constant(lookahead_time_s, gain)
+
+    def speed(self, qd_target: np.ndarray, acceleration: float, now_s: float) -> None:
+        """``speedj``: ramp the joint velocities to ``qd_target`` [rad/s], the leading joint at ``acceleration``
+        [rad/s^2]."""
+        with self._lock:
+            self._advance(now_s)
+            self._anchor(now_s)
+            target = np.array(qd_target, dtype=float)
+            delta = np.abs(target - self._qd)
+            lead = float(np.max(delta))
+            self._speed_target = target
+            self._speed_rate = np.full(6, float(acceleration)) if lead == 0 else acceleration * delta / lead
+            self.mode = "speed"
+
+    def stop(self, deceleration: float, now_s: float) -> float:
+        """Decelerate to rest, the leading joint at ``deceleration`` [rad/s^2]; returns when [s] it is at rest."""
+        with self._lock:
+            self._advance(now_s)
+            self._anchor(now_s)
+            lead = float(np.max(np.abs(self._qd)))
+            if lead == 0.0 or deceleration <= 0:
+                self._qd = np.zeros(6)
+                self.mode = "free"
+                return self._t
+            self._stop_q0, self._stop_qd0, self._stop_t0 = self._q.copy(), self._qd.copy(), self._t
+            self._stop_duration = lead / float(deceleration)
+            self.mode = "stop"
+            return self._t + self._stop_duration
+
+    def at_rest(self, now_s: float) -> bool:
+        """Whether the arm is at rest (and stays so) at ``now_s`` [s]."""
+        with self._lock:
+            self._advance(now_s)
+            return self.mode == "free" and not np.any(self._qd)
+
+    def take_violation(self) -> str:
+        """The recorded speed-limit violation ('' if none), cleared."""
+        with self._lock:
+            violation, self.violation = self.violation, ""
+            return violation
+
+    def reset_peak(self) -> None:
+        """Forget :attr:`peak_speed_rad_s` (and a recorded violation)."""
+        with self._lock:
+            self.peak_speed_rad_s, self.violation = 0.0, ""
+
+    # -- dynamics -----------------------------------------------------------------------------------------------
+
+    def _anchor(self, now_s: float) -> None:
+        """In free mode, move the exact state's anchor to ``now_s`` (a mode change starts from there)."""
+        if self.mode == "free":
+            self._q = self._q + self._qd * (now_s - self._t)
+            self._t = float(now_s)
+
+    def _reference(self, t_s: float) -> np.ndarray:
+        frac = min(1.0, max(0.0, (t_s - self._ref_t0) / self._ref_duration))
+        return self._ref_from + (self._ref_to - self._ref_from) * frac
+
+    def _advance(self, t_s: float) -> None:
+        if self.mode == "stop":
+            self._advance_stop(t_s)
+        dt = self.period_s
+        while self.mode in ("servo", "speed") and self._t + dt <= t_s + 1e-12:
+            q, qd = self._q, self._qd
+            if self.mode == "servo":
+                ref = self._reference(self._t + dt)
+                q_new = ref + (q - ref) * math.exp(-dt / self._tau)
+                held = self._t + dt >= self._ref_t0 + self._ref_duration
+                if held and float(np.max(np.abs(q_new - ref))) < 1e-10:
+                    q_new = ref.copy()  # converged on a held target: exactly at rest
+                qd_new = (q_new - q) / dt
+            else:
+                step = np.clip(self._speed_target - qd, -self._speed_rate * dt, self._speed_rate * dt)
+                qd_new = qd + step
+                q_new = q + 0.5 * (qd + qd_new) * dt
+            self._q, self._qd, self._t = q_new, qd_new, self._t + dt
+            self._check_speed()
+
+    def _advance_stop(self, t_s: float) -> None:
+        duration = self._stop_duration
+        s = min(max(t_s - self._stop_t0, 0.0), duration)
+        self._q = self._stop_q0 + self._stop_qd0 * (s - s * s / (2.0 * duration))
+        self._qd = self._stop_qd0 * (1.0 - s / duration)
+        self._t = self._stop_t0 + s
+        if s >= duration:
+            self._qd = np.zeros(6)
+            self.mode = "free"
+
+    def _check_speed(self) -> None:
+        speed = float(np.max(np.abs(self._qd)))
+        self.peak_speed_rad_s = max(self.peak_speed_rad_s, speed)
+        if speed > self.speed_limit_rad_s + JOINT_SPEED_TOLERANCE_RAD_S and not self.violation:
+            joint = int(np.argmax(np.abs(self._qd)))
+            self.violation = (
+                f"joint {joint} at {speed:.3f} rad/s exceeds the joint speed limit {self.speed_limit_rad_s:.3f} rad/s"
+            )
+
+
+# -- ur-rtde's control script, emulated --------------------------------------------------------------------------
+
+#: Values of ``output_int_register_0`` (+ offset) that the control script writes: ready for a command, done.
+SCRIPT_READY = 1
+SCRIPT_DONE = 2
+#: Command codes of ur-rtde's control script (``input_int_register_0`` + offset) that are emulated.
+CMD_NONE = 0
+CMD_SPEEDJ = 9
+CMD_SERVOJ = 11
+CMD_SPEED_STOP = 15
+CMD_SERVO_STOP = 16
+CMD_SET_PAYLOAD = 17
+CMD_FORCE_MODE_SET_DAMPING = 20
+CMD_FORCE_MODE_SET_GAIN_SCALING = 21
+CMD_GET_STEPTIME = 26
+CMD_SET_TCP = 29
+CMD_PROTECTIVE_STOP = 31
+CMD_STOPL = 33
+CMD_STOPJ = 34
+CMD_SET_WATCHDOG = 35
+CMD_IS_STEADY = 47
+CMD_STOP_SCRIPT = 255
+#: Names of the emulated command codes (for logs and :attr:`ControlScript.commands`).
+SCRIPT_COMMANDS: dict[int, str] = {
+    CMD_SPEEDJ: "speedJ",
+    CMD_SERVOJ: "servoJ",
+    CMD_SPEED_STOP: "speedStop",
+    CMD_SERVO_STOP: "servoStop",
+    CMD_SET_PAYLOAD: "setPayload",
+    CMD_FORCE_MODE_SET_DAMPING: "forceModeSetDamping",
+    CMD_FORCE_MODE_SET_GAIN_SCALING: "forceModeSetGainScaling",
+    CMD_GET_STEPTIME: "getStepTime",
+    CMD_SET_TCP: "setTcp",
+    CMD_PROTECTIVE_STOP: "triggerProtectiveStop",
+    CMD_STOPL: "stopL",
+    CMD_STOPJ: "stopJ",
+    CMD_SET_WATCHDOG: "setWatchdog",
+    CMD_IS_STEADY: "isSteady",
+    CMD_STOP_SCRIPT: "stopScript",
+}
+#: Commands the script processes every loop iteration and answers with "ready" (ur-rtde does not wait for
+#: "done"); the script's list, restricted to the emulated ones.
+REALTIME_COMMANDS = frozenset({CMD_SPEEDJ, CMD_SERVOJ, CMD_GET_STEPTIME})
+#: Commands that move the arm (they need a :class:`ServoArm` as the simulator's source).
+MOTION_COMMANDS = frozenset({CMD_SERVOJ, CMD_SPEEDJ, CMD_SERVO_STOP, CMD_SPEED_STOP, CMD_STOPJ, CMD_STOPL})
+#: Commands accepted without an effect on the simulated arm (payload, TCP, force-mode tuning).
+NO_EFFECT_COMMANDS = frozenset(
+    {CMD_SET_PAYLOAD, CMD_FORCE_MODE_SET_DAMPING, CMD_FORCE_MODE_SET_GAIN_SCALING, CMD_SET_TCP}
+)
+#: The name of ur-rtde's control program (its first line is ``def rtde_control():``).
+CONTROL_SCRIPT_NAME = "rtde_control"
+_PROGRAM_START = re.compile(r"^def\s+(\w+)\s*\(\s*\)\s*:", re.MULTILINE)
+_PROGRAM_END = re.compile(r"^end[ \t]*(?:#[^\n]*)?$", re.MULTILINE)
+_INT_OFFSET = re.compile(r"# int register offset\n\s*(\d+)")
+_FLOAT_OFFSET = re.compile(r"# float register offset\n\s*(\d+)")
+
+
+def split_programs(text: str) -> tuple[list[tuple[str, str]], str]:
+    """The complete top-level programs (``def name():`` ... ``end`` at column 0) in ``text``, as
+    ``(name, program text)``, and the text after the last one (an incomplete program so far)."""
+    programs: list[tuple[str, str]] = []
+    rest = text
+    while True:
+        start = _PROGRAM_START.search(rest)
+        if start is None:
+            return programs, rest
+        end = _PROGRAM_END.search(rest, start.end())
+        if end is None:
+            return programs, rest[start.start() :]
+        programs.append((start.group(1), rest[start.start() : end.end()] + "\n"))
+        rest = rest[end.end() :].lstrip("\n")
+
+
+class ControlScript:
+    """What ur-rtde's URScript (``rtde_control``) does with the RTDE registers, in Python.
+
+    The register protocol (all numbers plus the register offset the script was uploaded with, 0 or 24):
+
+    * the script's main loop reads the command code in ``input_int_register_0`` and answers in
+      ``output_int_register_0``: ``1`` ready, ``2`` done;
+    * "real-time" commands (:data:`REALTIME_COMMANDS`: servoJ, speedJ, getStepTime) are applied every loop and
+      answered with ready; ur-rtde sends the next one as soon as it sees ready;
+    * any other command runs once (``executing``) to its end, which may take time (a stop lasts until the arm
+      is at rest), then the script writes done; it runs again only after the client has cleared the command
+      register (code 0), which makes the script write ready;
+    * ``255`` (stopScript) ends the script without writing done.
+
+    Arguments come in the input double registers (servoJ: q in 0-5, speed 6, acceleration 7, ``t`` 8,
+    lookahead 9, gain 10; speedJ: qd in 0-5, acceleration 6, time 7; stops: deceleration in 0, ``async`` in
+    int register 1; setWatchdog: minimum frequency in 0). Invalid servo arguments and commands that are not
+    emulated are runtime errors: the program stops (as a URScript runtime error stops a real program), with
+    the reason in :attr:`error`.
+
+    The script runs in the simulator: :meth:`step` is called for every input package that carries the
+    command register, :meth:`tick` every controller cycle (it finishes blocking commands and runs the RTDE
+    watchdog set by setWatchdog: no input package with the command register for ``1 / min_frequency`` s
+    stops the program, the watchdog action ``"stop"``).
+    """
+
+    def __init__(self, sim: URSimulator, text: str) -> None:
+        self.sim = sim
+        self.text = text
+        int_offset = _INT_OFFSET.search(text)
+        float_offset = _FLOAT_OFFSET.search(text)
+        self.int_offset = int(int_offset.group(1)) if int_offset else 0
+        self.float_offset = int(float_offset.group(1)) if float_offset else 0
+        self.running = True
+        self.executing = False
+        #: When [controller s] the blocking command under way ends (``None``: none).
+        self.busy_until: float | None = None
+        self.error = ""
+        self.end_reason = ""
+        #: How often each command code was processed (realtime commands once per package).
+        self.commands: dict[int, int] = {}
+        self.watchdog_period_s: float | None = None
+        self.last_command_input_s = sim.now()
+
+    # -- registers ----------------------------------------------------------------------------------------------
+
+    @property
+    def command_register(self) -> str:
+        """The input register that carries the command code."""
+        return f"input_int_register_{self.int_offset}"
+
+    def _in_int(self, k: int) -> int:
+        return int(self.sim.inputs.get(f"input_int_register_{k + self.int_offset}", 0))  # type: ignore[call-overload]
+
+    def _in_double(self, k: int) -> float:
+        return float(self.sim.inputs.get(f"input_double_register_{k + self.float_offset}", 0.0))  # type: ignore[arg-type]
+
+    def _out_int(self, k: int, value: int) -> None:
+        self.sim._registers[f"output_int_register_{k + self.int_offset}"] = int(value)
+
+    def _out_double(self, k: int, value: float) -> None:
+        self.sim._registers[f"output_double_register_{k + self.float_offset}"] = float(value)
+
+    def signal_ready(self) -> None:
+        """``output_int_register_0 = 1``."""
+        self._out_int(0, SCRIPT_READY)
+
+    def signal_done(self) -> None:
+        """``output_int_register_0 = 2``."""
+        self._out_int(0, SCRIPT_DONE)
+
+    # -- the main loop ------------------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """The script's start: reset the async progress register, then ready."""
+        self._out_int(2, 1 << 16)  # reset_async_progress(): change count 1, no operation running
+        self.signal_ready()
+
+    def step(self, now_s: float) -> None:
+        """One pass of the script's main loop over the current command register."""
+        if not self.running or self.busy_until is not None:
+            return
+        cmd = self._in_int(0)
+        if cmd in REALTIME_COMMANDS:
+            self._process(cmd, now_s)
+            if self.running:
+                self.signal_ready()
+        elif cmd == CMD_NONE:
+            self.executing = False
+            self.signal_ready()
+        elif not self.executing:
+            self.executing = True
+            self._process(cmd, now_s)
+            if self.running and self.busy_until is None and cmd != CMD_STOP_SCRIPT:
+                self.signal_done()
+
+    def tick(self, now_s: float) -> None:
+        """Every controller cycle: finish a blocking command whose motion has ended; the RTDE watchdog."""
+        if not self.running:
+            return
+        arm = self.sim.arm
+        if self.busy_until is not None and now_s >= self.busy_until and (arm is None or arm.at_rest(now_s)):
+            self.busy_until = None
+            self.signal_done()
+            self.step(now_s)
+        period = self.watchdog_period_s
+        if period is not None and now_s - self.last_command_input_s > period:
+            late = now_s - self.last_command_input_s
+            self.end(f"RTDE watchdog: no input on {self.command_register} for {late:.3f} s (> {period:.3f} s)")
+
+    def end(self, reason: str, error: str = "") -> None:
+        """The program ends (stopScript, a runtime error, a stop from outside): the arm comes to rest."""
+        if not self.running:
+            return
+        self.running = False
+        self.busy_until = None
+        self.end_reason = reason
+        self.error = self.error or error
+        self.sim._say(f"control script ended: {reason}")
+        arm = self.sim.arm
+        if arm is not None and arm.mode in ("servo", "speed"):
+            arm.stop(PROGRAM_STOP_DECELERATION_RAD_S2, self.sim.now())
+
+    def _process(self, cmd: int, now_s: float) -> None:
+        self.commands[cmd] = self.commands.get(cmd, 0) + 1
+        totals = self.sim.command_counts
+        totals[cmd] = totals.get(cmd, 0) + 1
+        name = SCRIPT_COMMANDS.get(cmd)
+        if cmd not in REALTIME_COMMANDS:
+            self.sim._say(f"control script: {name or cmd}")
+        arm = self.sim.arm
+        if cmd in MOTION_COMMANDS:
+            if arm is None:
+                self.end("runtime error", f"{name}: the simulator's state source is not a ServoArm")
+            else:
+                self._motion(cmd, arm, now_s)
+        elif cmd == CMD_SET_WATCHDOG:
+            frequency = self._in_double(0)
+            self.watchdog_period_s = 1.0 / frequency if math.isfinite(frequency) and frequency > 0 else None
+            self.last_command_input_s = now_s
+        elif cmd == CMD_GET_STEPTIME:
+            self._out_double(0, CONTROL_PERIOD_S)
+        elif cmd == CMD_IS_STEADY:
+            self._out_int(1, int(arm is not None and arm.at_rest(now_s)))
+        elif cmd == CMD_PROTECTIVE_STOP:
+            self.sim.protective_stop()
+        elif cmd == CMD_STOP_SCRIPT:
+            self.end("stopScript")
+        elif cmd not in NO_EFFECT_COMMANDS:
+            self.end("runtime error", f"command {cmd} is not emulated by hil.ur_sim (see hil/README.md)")
+
+    def _motion(self, cmd: int, arm: ServoArm, now_s: float) -> None:
+        """servoJ, speedJ and the stops (see the class docs for their registers)."""
+        name = SCRIPT_COMMANDS[cmd]
+        if cmd == CMD_SERVOJ:
+            q = np.array([self._in_double(k) for k in range(6)])
+            t, lookahead, gain = self._in_double(8), self._in_double(9), self._in_double(10)
+            problem = _servo_problem(q, t, lookahead, gain)
+            if problem:
+                self.end("runtime error", f"servoj: {problem}")
+                return
+            arm.servo(q, t, lookahead, gain, now_s)
+        elif cmd == CMD_SPEEDJ:
+            qd = np.array([self._in_double(k) for k in range(6)])
+            acceleration = self._in_double(6)
+            if not (np.all(np.isfinite(qd)) and math.isfinite(acceleration) and acceleration > 0):
+                self.end("runtime error", f"speedj: bad arguments qd={qd.tolist()}, a={acceleration!r}")
+                return
+            arm.speed(qd, acceleration, now_s)
+        else:
+            deceleration = self._in_double(0)
+            if not (math.isfinite(deceleration) and deceleration > 0):
+                self.end("runtime error", f"{name}: deceleration must be > 0. Got: {deceleration!r}")
+                return
+            ends = arm.stop(deceleration, now_s)
+            asynchronous = cmd in (CMD_STOPJ, CMD_STOPL) and self._in_int(1) == 1
+            if not asynchronous:
+                self.busy_until = ends
+
+
+def _servo_problem(q: np.ndarray, t: float, lookahead: float, gain: float) -> str:
+    """Why ``servoj(q, t, lookahead_time, gain)`` is a runtime error on a UR ('' if it is not)."""
+    if not np.all(np.isfinite(q)):
+        return f"q must be finite. Got: {q.tolist()}"
+    if not (math.isfinite(t) and t > 0):
+        return f"t must be > 0. Got: {t!r}"
+    if not (math.isfinite(lookahead) and 0.03 <= lookahead <= 0.2):
+        return f"lookahead_time must be in [0.03, 0.2]. Got: {lookahead!r}"
+    if not (math.isfinite(gain) and 100 <= gain <= 2000):
+        return f"gain must be in [100, 2000]. Got: {gain!r}"
+    return ""
+
+
 # -- the server -------------------------------------------------------------------------------------------------
 
 
@@ -308,6 +805,13 @@ class _Recipe:
     fmt: struct.Struct
     period_s: float
     next_s: float = 0.0
+    #: Per field: its name and the value sent when the simulator has none (precomputed at setup).
+    fields: list[tuple[str, object]] = field(default_factory=list)
+    #: Controller time [s] of the last package sent (``None`` before one, and during an injected stall).
+    last_sent_s: float | None = None
+
+    def __post_init__(self) -> None:
+        self.fields = [(name, _zero(rtde_type(name) or "DOUBLE")) for name in self.names]
 
 
 @dataclass
@@ -316,8 +820,11 @@ class _Client:
     address: tuple[str, int]
     send_lock: threading.Lock = field(default_factory=threading.Lock)
     outputs: list[_Recipe] = field(default_factory=list)
-    inputs: dict[int, tuple[list[str], struct.Struct]] = field(default_factory=dict)
+    #: Input recipes by id: the names, the packing, and how many values each field has.
+    inputs: dict[int, tuple[list[str], struct.Struct, list[int]]] = field(default_factory=dict)
     protocol: int = 1
+    next_output_recipe: int = 1
+    next_input_recipe: int = 1
     started: threading.Event = field(default_factory=threading.Event)
     closed: threading.Event = field(default_factory=threading.Event)
 
@@ -352,8 +859,11 @@ class URSimulator:
         host: Address to listen on.
         rtde_port: RTDE port (0: a free port, read it back from :attr:`rtde_port` after :meth:`start`).
         dashboard_port: Dashboard port (0: a free port; ``None``: no dashboard).
+        script_port: Script port, where programs are uploaded as URScript text (30003, the real-time
+            interface's port, as ur-rtde uses it; 0: a free port; ``None``: not served).
         q0: Start joint positions [rad], shape (6,) (the arm at rest).
-        source: Where the joint state comes from (default :class:`IntegratorSource` at ``q0``).
+        source: Where the joint state comes from (default a :class:`ServoArm` at ``q0``, which the emulated
+            control script moves; any other source cannot be moved by servoJ and the like).
         max_frequency_hz: Highest output rate [Hz] (500 on e-Series); a recipe asking more gets this.
         controller_version: (major, minor, bugfix, build) answered to ``'v'``.
         log: Called with one line per request (``None``: silent).
@@ -364,6 +874,7 @@ class URSimulator:
         host: str = "127.0.0.1",
         rtde_port: int = 30004,
         dashboard_port: int | None = 29999,
+        script_port: int | None = 30003,
         q0: Sequence[float] = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0),
         source: StateSource | None = None,
         max_frequency_hz: float = 500.0,
@@ -373,8 +884,10 @@ class URSimulator:
         if not (math.isfinite(max_frequency_hz) and max_frequency_hz > 0):
             raise ValueError(f"max_frequency_hz must be a finite number > 0 [Hz]. Got: {max_frequency_hz!r}")
         self.host = host
-        self._ports = {"rtde": rtde_port, "dashboard": dashboard_port}
-        self.source: StateSource = IntegratorSource(_vector6(q0, "q0")) if source is None else source
+        self._ports = {"rtde": rtde_port, "dashboard": dashboard_port, "script": script_port}
+        self.source: StateSource = ServoArm(_vector6(q0, "q0")) if source is None else source
+        #: The arm the control script moves (``None`` when ``source`` is not a :class:`ServoArm`).
+        self.arm: ServoArm | None = self.source if isinstance(self.source, ServoArm) else None
         self.max_frequency_hz = float(max_frequency_hz)
         self.controller_version = controller_version
         self._log = log
@@ -392,8 +905,23 @@ class URSimulator:
         self._threads: list[threading.Thread] = []
         self._t0 = time.monotonic()
         self._running = False
-        self._next_recipe = 1
         self.packages_sent = 0
+        #: The longest an output package came late [s] (beyond its period; not counting injected stalls), and
+        #: when [controller s]: how far the simulator itself (a Python process) fell behind real time.
+        self.max_output_delay_s = 0.0
+        self.max_output_delay_at_s = 0.0
+        # The program (uploaded on the script port); guards it, the inputs it reads and the registers it writes.
+        self._program_lock = threading.RLock()
+        self._script: ControlScript | None = None
+        self._program_name = ""
+        #: The text of the last program received on the script port ('' before one).
+        self.last_script = ""
+        #: Programs received on the script port.
+        self.scripts_received = 0
+        #: Why the last program ended ('' while it runs or before one).
+        self.program_end_reason = ""
+        #: Command codes processed by every control script so far (code -> count).
+        self.command_counts: dict[int, int] = {}
 
     # -- life cycle ---------------------------------------------------------------------------------------------
 
@@ -407,6 +935,11 @@ class URSimulator:
         """The dashboard port listened on, or ``None`` when there is no dashboard."""
         return self._ports["dashboard"]
 
+    @property
+    def script_port(self) -> int | None:
+        """The script port listened on, or ``None`` when it is not served."""
+        return self._ports["script"]
+
     def now(self) -> float:
         """Controller time [s]: seconds since :meth:`start` (the ``timestamp`` field)."""
         return time.monotonic() - self._t0
@@ -417,7 +950,8 @@ class URSimulator:
             return self
         self._t0 = time.monotonic()
         self._running = True
-        for name, serve in (("rtde", self._serve_rtde), ("dashboard", self._serve_dashboard)):
+        services = (("rtde", self._serve_rtde), ("dashboard", self._serve_dashboard), ("script", self._serve_script))
+        for name, serve in services:
             port = self._ports[name]
             if port is None:
                 continue
@@ -433,6 +967,7 @@ class URSimulator:
             self._ports[name] = listener.getsockname()[1]
             self._listeners.append(listener)
             self._spawn(self._accept, listener, serve, name=f"ur_sim-{name}-accept")
+        self._spawn(self._run_controller, name="ur_sim-controller")
         return self
 
     def close(self) -> None:
@@ -486,14 +1021,18 @@ class URSimulator:
 
     def set_safety_status_bits(self, bits: int) -> None:
         """Send ``bits`` as ``safety_status_bits`` from the next package on. Any bit other than normal/reduced
-        mode stops the arm where it is (velocity 0)."""
+        mode stops the arm where it is (velocity 0) and aborts the running program (as a protective or
+        emergency stop aborts a UR's program)."""
         if not isinstance(bits, int) or not 0 <= bits < 1 << 32:
             raise ValueError(f"bits must be an int in [0, 2**32). Got: {bits!r}")
-        if bits & ~0b11:
-            q, _ = self.state()
-            self.source.set_state(q, np.zeros(6), self.now())
-        with self._lock:
-            self._safety_bits = bits
+        with self._program_lock:
+            if bits & ~0b11:
+                q, _ = self.state()
+                self.source.set_state(q, np.zeros(6), self.now())
+                if self._script is not None:
+                    self._script.end(f"safety stop (safety status bits {bits:#x})")
+            with self._lock:
+                self._safety_bits = bits
 
     def protective_stop(self) -> None:
         """Inject a protective stop (bits 2 and 10; the arm halts)."""
@@ -530,9 +1069,80 @@ class URSimulator:
         """Serve new connections again after ``drop_connections(refuse=True)``."""
         self._refuse = False
 
+    # -- the program --------------------------------------------------------------------------------------------
+
+    @property
+    def program_running(self) -> bool:
+        """Whether a program runs (``robot_status_bits`` bit 1, ``runtime_state`` PLAYING)."""
+        script = self._script
+        return script is not None and script.running
+
+    def stop_program(self, reason: str = "stopped from outside") -> None:
+        """End the running program (as the dashboard's ``stop`` does); the arm comes to rest."""
+        with self._program_lock:
+            if self._script is not None:
+                self._script.end(reason)
+
+    def program_status(self) -> dict[str, object]:
+        """The program: its name, whether it runs, why it ended, its error, the command codes it processed
+        (``commands``: code -> count; ``commands_total``: over every control script so far), the register
+        offset and the watchdog period [s] (``None``: no watchdog)."""
+        with self._program_lock:
+            script = self._script
+            return {
+                "name": self._program_name,
+                "running": self.program_running,
+                "end_reason": self.program_end_reason if script is None else script.end_reason,
+                "error": "" if script is None else script.error,
+                "commands": {} if script is None else dict(script.commands),
+                "commands_total": dict(self.command_counts),
+                "register_offset": None if script is None else script.int_offset,
+                "watchdog_period_s": None if script is None else script.watchdog_period_s,
+                "scripts_received": self.scripts_received,
+            }
+
+    def peak_joint_speed(self) -> float:
+        """The largest joint speed [rad/s] the control script has moved the arm at (0 without a ServoArm)."""
+        return 0.0 if self.arm is None else self.arm.peak_speed_rad_s
+
+    def reset_peak_joint_speed(self) -> None:
+        """Forget :meth:`peak_joint_speed`."""
+        if self.arm is not None:
+            self.arm.reset_peak()
+
+    def run_program(self, text: str) -> None:
+        """Run ``text``, a complete program (``def name(): ... end``), as if uploaded on the script port: the
+        running program stops first (the arm comes to rest); ur-rtde's control script (``rtde_control``) is
+        emulated by :class:`ControlScript`; any other program is kept in :attr:`last_script` but not run
+        (URScript is not interpreted). A protective or emergency stop refuses every program."""
+        match = _PROGRAM_START.search(text)
+        name = match.group(1) if match else "<unnamed>"
+        with self._program_lock:
+            self.last_script = text
+            self.scripts_received += 1
+            if self._script is not None:
+                self._script.end(f"replaced by a new program ({name})")
+                self.program_end_reason = self._script.end_reason
+            self._script = None
+            self._program_name = name
+            if self._safety_bits & ~0b11:
+                self.program_end_reason = f"refused: safety status bits {self._safety_bits:#x} (unlock first)"
+                self._say(f"program {name}: {self.program_end_reason}")
+                return
+            if name != CONTROL_SCRIPT_NAME:
+                self.program_end_reason = f"{name} is not emulated (URScript is not interpreted)"
+                self._say(f"program {name}: {self.program_end_reason}")
+                return
+            script = ControlScript(self, text)
+            self._script = script
+            self.program_end_reason = ""
+            script.start()
+            script.step(self.now())
+            self._say(f"program {name} running (register offset {script.int_offset})")
+
     @property
     def client_count(self) -> int:
-        """Connected clients (RTDE and dashboard)."""
+        """Connected clients (RTDE, dashboard and script port)."""
         with self._lock:
             return len(self._clients)
 
@@ -562,6 +1172,31 @@ class URSimulator:
             with self._lock:
                 self._clients.append(client)
             self._spawn(self._run_client, client, serve, name=f"ur_sim-client-{address[1]}")
+
+    def _run_controller(self) -> None:
+        """The controller's cycle: the arm's speed check (a violation is a protective stop) and the script's
+        tick (blocking commands, the RTDE watchdog)."""
+        period = CONTROL_PERIOD_S
+        next_s = time.monotonic()
+        while self._running:
+            next_s += period
+            wait = next_s - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            else:
+                next_s = time.monotonic()  # after a hiccup, do not run a burst of ticks
+            with self._program_lock:
+                now = self.now()
+                if self.arm is not None:
+                    self.arm.sample(now)
+                    violation = self.arm.take_violation()
+                    if violation and not self._safety_bits & ~0b11:
+                        self._say(f"protective stop: {violation}")
+                        self.protective_stop()
+                        if self._script is not None:
+                            self._script.error = self._script.error or violation
+                if self._script is not None:
+                    self._script.tick(now)
 
     def _run_client(self, client: _Client, serve: Callable[[_Client], None]) -> None:
         try:
@@ -631,8 +1266,8 @@ class URSimulator:
             if not (math.isfinite(frequency) and 0 < frequency <= self.max_frequency_hz):
                 frequency = self.max_frequency_hz
             fmt = struct.Struct(">B" + "".join(TYPE_FORMATS[t] for t in types if t))
-            recipe = _Recipe(self._next_recipe, names, fmt, 1.0 / frequency)
-            self._next_recipe = self._next_recipe % 255 + 1
+            recipe = _Recipe(client.next_output_recipe, names, fmt, 1.0 / frequency)
+            client.next_output_recipe = client.next_output_recipe % 255 + 1
             client.outputs.append(recipe)
             recipe_id = recipe.recipe_id
         else:
@@ -646,9 +1281,11 @@ class URSimulator:
         self._say(f"I {len(names)} inputs: {','.join(names)}")
         recipe_id = 0
         if all(types) and names:
-            recipe_id = self._next_recipe
-            self._next_recipe = self._next_recipe % 255 + 1
-            client.inputs[recipe_id] = (names, struct.Struct(">" + "".join(TYPE_FORMATS[t] for t in types if t)))
+            recipe_id = client.next_input_recipe
+            client.next_input_recipe = client.next_input_recipe % 255 + 1
+            known = [t for t in types if t]
+            packing = struct.Struct(">" + "".join(TYPE_FORMATS[t] for t in known))
+            client.inputs[recipe_id] = (names, packing, [_width(t) for t in known])
         answer = ",".join(t or "NOT_FOUND" for t in types)
         client.send(RTDE_CONTROL_PACKAGE_SETUP_INPUTS, struct.pack(">B", recipe_id) + answer.encode())
 
@@ -657,20 +1294,25 @@ class URSimulator:
         if recipe is None:
             self._say(f"U for unknown input recipe {payload[:1]!r}")
             return
-        names, fmt = recipe
-        flat = list(fmt.unpack(payload[1 : 1 + fmt.size]))
-        for name in names:
-            zero = _zero(rtde_type(name) or "DOUBLE")
-            n = len(zero) if isinstance(zero, list) else 1
-            value = flat[:n] if n > 1 else flat[0]
-            del flat[:n]
-            self.inputs[name] = value
+        names, fmt, widths = recipe
+        flat = fmt.unpack(payload[1 : 1 + fmt.size])
+        with self._program_lock:
+            k = 0
+            for name, n in zip(names, widths, strict=True):
+                self.inputs[name] = list(flat[k : k + n]) if n > 1 else flat[k]
+                k += n
+            script = self._script
+            if script is not None and script.running and script.command_register in names:
+                now = self.now()
+                script.last_command_input_s = now
+                script.step(now)
 
     def _values(self, t_s: float) -> dict[str, object]:
         q, qd = self.source.sample(t_s)
         bits = self._safety_bits
         stopped = bool(bits & ~0b11)
         mode = _safety_mode(bits)
+        running = self.program_running
         values: dict[str, object] = {
             "timestamp": t_s,
             "target_q": q.tolist(),
@@ -683,8 +1325,8 @@ class URSimulator:
             "safety_status": mode,
             "speed_scaling": 0.0 if stopped else 1.0,
             "target_speed_fraction": 1.0,
-            "runtime_state": RUNTIME_STATE_STOPPED,
-            "robot_status_bits": ROBOT_STATUS_POWER_ON,
+            "runtime_state": RUNTIME_STATE_PLAYING if running else RUNTIME_STATE_STOPPED,
+            "robot_status_bits": ROBOT_STATUS_POWER_ON | (ROBOT_STATUS_PROGRAM_RUNNING if running else 0),
             "safety_status_bits": bits,
             "actual_main_voltage": 48.0,
             "actual_robot_voltage": 48.0,
@@ -695,9 +1337,8 @@ class URSimulator:
 
     def _package(self, recipe: _Recipe, values: dict[str, object]) -> bytes:
         flat: list[object] = [recipe.recipe_id]
-        for name in recipe.names:
-            rtde = rtde_type(name) or "DOUBLE"
-            value = values.get(name, _zero(rtde))
+        for name, zero in recipe.fields:
+            value = values.get(name, zero)
             if isinstance(value, list):
                 flat.extend(value)
             else:
@@ -727,10 +1368,16 @@ class URSimulator:
                     if recipe.next_s < now:
                         recipe.next_s = now + recipe.period_s
                     if self._stalled:
+                        recipe.last_sent_s = None  # an injected stall is not the simulator's own delay
                         continue
                     values = self._values(now) if values is None else values
                     client.send(RTDE_DATA_PACKAGE, self._package(recipe, values))
                     self.packages_sent += 1
+                    if recipe.last_sent_s is not None:
+                        gap = now - recipe.last_sent_s - recipe.period_s
+                        if gap > self.max_output_delay_s:
+                            self.max_output_delay_s, self.max_output_delay_at_s = gap, now
+                    recipe.last_sent_s = now
         except OSError as exc:
             self._say(f"stream to {client.address}: {exc}")
             client.close()
@@ -747,10 +1394,11 @@ class URSimulator:
             names = {1: "NORMAL", 2: "REDUCED", 3: "PROTECTIVE_STOP", 4: "RECOVERY", 5: "SAFEGUARD_STOP"}
             names |= {6: "SYSTEM_EMERGENCY_STOP", 7: "ROBOT_EMERGENCY_STOP", 8: "VIOLATION", 9: "FAULT"}
             return f"{'Safetystatus' if low == 'safetystatus' else 'Safetymode'}: {names[_safety_mode(bits)]}"
+        running = self.program_running
         if low == "programstate":
-            return "STOPPED <unnamed>"
+            return f"{'PLAYING' if running else 'STOPPED'} {self._program_name or '<unnamed>'}"
         if low == "running":
-            return "Program running: false"
+            return f"Program running: {'true' if running else 'false'}"
         if low == "is in remote control":
             return "true"
         if low == "polyscopeversion":
@@ -769,7 +1417,14 @@ class URSimulator:
         if low in ("power on", "power off", "brake release"):
             return {"power on": "Powering on", "power off": "Powering off", "brake release": "Brake releasing"}[low]
         if low == "stop":
+            # "Stopped" also when nothing runs: ur-rtde stops its script, then sends "stop", and throws on any
+            # other answer.
+            self.stop_program("dashboard stop")
             return "Stopped"
+        if low.startswith("popup "):
+            return "showing popup"
+        if low == "close popup":
+            return "closing popup"
         return f"could not understand: '{c}'"
 
     def _serve_dashboard(self, client: _Client) -> None:
@@ -788,6 +1443,24 @@ class URSimulator:
                     client.sock.sendall(b"Disconnected\n")
                     return
                 client.sock.sendall(self._dashboard_answer(command).encode() + b"\n")
+
+    # -- script port --------------------------------------------------------------------------------------------
+
+    def _serve_script(self, client: _Client) -> None:
+        """Read URScript text; every complete top-level program (``def name():`` ... ``end``) runs (see
+        :meth:`run_program`). Nothing is sent back (a real controller streams its real-time state here)."""
+        buffer = ""
+        while self._running and not client.closed.is_set():
+            chunk = client.sock.recv(65536)
+            if not chunk:
+                if buffer.strip():
+                    self._say(f"script port: {len(buffer)} characters without a complete program, ignored")
+                return
+            buffer += chunk.decode(errors="replace")
+            programs, buffer = split_programs(buffer)
+            for name, text in programs:
+                self._say(f"script port: program {name} ({len(text)} characters)")
+                self.run_program(text)
 
 
 # -- in a child process ----------------------------------------------------------------------------------------
@@ -808,8 +1481,18 @@ REMOTE_METHODS = (
     "safety_status_bits",
     "client_count",
     "packages_sent",
+    "max_output_delay_s",
+    "max_output_delay_at_s",
     "output_requests",
     "inputs",
+    "last_script",
+    "scripts_received",
+    "program_running",
+    "program_status",
+    "stop_program",
+    "run_program",
+    "peak_joint_speed",
+    "reset_peak_joint_speed",
 )
 
 
@@ -819,7 +1502,7 @@ def _child(conn: Connection, kwargs: dict[str, object]) -> None:
     except Exception as exc:  # reported to the parent, which raises it
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
         return
-    conn.send(("ok", (sim.rtde_port, sim.dashboard_port)))
+    conn.send(("ok", (sim.rtde_port, sim.dashboard_port, sim.script_port)))
     try:
         while True:
             try:
@@ -862,6 +1545,7 @@ class URSimProcess:
         self._lock = threading.Lock()
         self.rtde_port = 0
         self.dashboard_port: int | None = None
+        self.script_port: int | None = None
         self.host = str(kwargs.get("host", "127.0.0.1"))
 
     def start(self) -> URSimProcess:
@@ -881,7 +1565,7 @@ class URSimProcess:
         if status != "ok":
             self.close()
             raise RuntimeError(f"ur_sim child failed to start: {value}")
-        self.rtde_port, self.dashboard_port = value
+        self.rtde_port, self.dashboard_port, self.script_port = value
         return self
 
     def call(self, name: str, *args: object) -> object:
@@ -934,11 +1618,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``python -m hil.ur_sim``: serve a simulated UR controller until interrupted."""
     parser = argparse.ArgumentParser(
         prog="python -m hil.ur_sim",
-        description="A simulated UR e-Series controller on loopback: RTDE and a minimal dashboard server.",
+        description=(
+            "A simulated UR e-Series controller on loopback: RTDE, a minimal dashboard server, and the script port "
+            "on which ur-rtde's control script is accepted and emulated."
+        ),
     )
     parser.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     parser.add_argument("--rtde-port", type=int, default=30004, help="RTDE port (default 30004; 0: any free)")
     parser.add_argument("--dashboard-port", type=int, default=29999, help="dashboard port (default 29999; -1: off)")
+    parser.add_argument(
+        "--script-port", type=int, default=30003, help="script upload port (default 30003; 0: any free; -1: off)"
+    )
     parser.add_argument("--q0", type=float, nargs=6, metavar="Q", help="start joint positions [rad]")
     parser.add_argument("--max-frequency", type=float, default=500.0, help="highest output rate [Hz] (500)")
     parser.add_argument("--version", default="5.11.0.0", help="controller version answered (default 5.11.0.0)")
@@ -954,13 +1644,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         host=args.host,
         rtde_port=args.rtde_port,
         dashboard_port=None if args.dashboard_port < 0 else args.dashboard_port,
+        script_port=None if args.script_port < 0 else args.script_port,
         max_frequency_hz=args.max_frequency,
         controller_version=(version[0], version[1], version[2], version[3]),
         log=print if args.verbose else None,
         **kwargs,  # type: ignore[arg-type]
     )
     sim.start()
-    print(f"ur_sim: RTDE on {sim.host}:{sim.rtde_port}, dashboard on {sim.dashboard_port} (Ctrl-C to stop)")
+    print(
+        f"ur_sim: RTDE on {sim.host}:{sim.rtde_port}, dashboard on {sim.dashboard_port}, "
+        f"script port {sim.script_port} (Ctrl-C to stop)"
+    )
     sim.serve_forever()
     return 0
 

@@ -4,20 +4,52 @@ from __future__ import annotations
 
 import random
 import socket
+from collections.abc import Sequence
 
+import numpy as np
 import pytest
 
+from ippo_ctrl.controller import JointCommand
+from ippo_ctrl.robot.model import JointLimits
 
-def free_loopback_host(port: int = 30004) -> str:
-    """A loopback address where TCP ``port`` is free (ur-rtde's receive interface cannot change the port);
-    skips the test when none is found."""
+#: The ports ur-rtde 1.6.5 dials, fixed: RTDE, dashboard, script upload (the control interface needs all three).
+UR_RTDE_PORTS = (30004, 29999, 30003)
+
+
+def free_loopback_host(*ports: int) -> str:
+    """A loopback address where every TCP port in ``ports`` (default: 30004) is free (ur-rtde's interfaces
+    cannot change their ports, see :data:`UR_RTDE_PORTS`); skips the test when none is found."""
+    wanted = ports or (30004,)
     rng = random.Random()
     for _ in range(50):
         host = f"127.{rng.randrange(1, 255)}.{rng.randrange(1, 255)}.{rng.randrange(2, 255)}"
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-            try:
-                probe.bind((host, port))
-            except OSError:
-                continue
-        return host
-    pytest.skip(f"no loopback address with port {port} free")
+        if all(_port_free(host, port) for port in wanted):
+            return host
+    pytest.skip(f"no loopback address with ports {wanted} free")
+
+
+def _port_free(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        try:
+            probe.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def assert_commands_within_limits(
+    commands: Sequence[JointCommand], limits: JointLimits, dt_s: float, rtol: float = 1e-6
+) -> None:
+    """Every command within the position range, the velocity and acceleration limits; consecutive ones no
+    further apart than the velocity, acceleration and jerk limits allow in one cycle ``dt_s`` [s]."""
+    assert commands, "no command was sent"
+    q = np.array([c.q for c in commands])
+    qd = np.array([c.qd for c in commands])
+    qdd = np.array([c.qdd for c in commands])
+    assert np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.all(np.isfinite(qdd))
+    assert np.all(q >= limits.lower) and np.all(q <= limits.upper)
+    assert np.all(np.abs(qd) <= limits.velocity * (1 + rtol))
+    assert np.all(np.abs(qdd) <= limits.acceleration * (1 + rtol))
+    assert np.all(np.abs(np.diff(q, axis=0)) <= limits.velocity * dt_s * (1 + rtol) + 1e-12)
+    assert np.all(np.abs(np.diff(qd, axis=0)) <= limits.acceleration * dt_s * (1 + rtol) + 1e-12)
+    assert np.all(np.abs(np.diff(qdd, axis=0)) <= limits.jerk * dt_s * (1 + rtol) + 1e-12)

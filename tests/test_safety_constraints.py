@@ -86,11 +86,11 @@ def test_position_limit_keeps_the_next_cycle_inside() -> None:
 
 
 def test_velocity_limit_rows() -> None:
-    c = velocity_limit(state(qd=np.full(6, 1.0)), LIM.velocity, LIM.acceleration, LIM.jerk, DT)
+    c = velocity_limit(state(qd=np.full(6, 1.0)), LIM.velocity, LIM.jerk, DT)
     assert c.G.shape == (12, 6)  # one upper and one lower bound per joint: the tighter of |x| <= v_max and ramp-down
     assert c.violation(LIM.velocity) > 0  # accelerating to v_max from 1 rad/s leaves no room to ramp down
     assert c.violation(np.full(6, 1.0)) <= 0
-    at_max = velocity_limit(state(qd=LIM.velocity), LIM.velocity, LIM.acceleration, LIM.jerk, DT)
+    at_max = velocity_limit(state(qd=LIM.velocity), LIM.velocity, LIM.jerk, DT)
     assert at_max.violation(LIM.velocity) <= 1e-12
     assert at_max.violation(LIM.velocity + 1e-6) > 0
 
@@ -283,3 +283,31 @@ def test_filter_rows_are_the_three_clearance_constraints(seed: int) -> None:
             # atol: a pair the joints barely move (|g| ~ 1e-15, e.g. the shoulder capsule over the table) gets a
             # bound of ~1e-9 m/s that depends on the rounding of g
             np.testing.assert_allclose(c.h, expected[kind].h, rtol=1e-10, atol=1e-8)
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.5, 0.1])
+def test_joint_bounds_stay_feasible_while_accelerating_into_the_velocity_limit(scale: float) -> None:
+    """Full throttle, then full brake, then full throttle the other way, every cycle at the edge of the box:
+    the velocity row must be invariant under the acceleration and jerk rows (lb <= ub at every cycle, and
+    |x| <= v_max), whatever the limit scales (the docs example at 0.1 once found 1.8e-5 rad/s of overlap)."""
+    from ippo_ctrl.safety._kernels import joint_bounds
+    from ippo_ctrl.safety.velocity_limit import velocity_bounds
+
+    v, a, j = scale * LIM.velocity, scale * LIM.acceleration, scale * LIM.jerk
+    upper_m, lower_m = np.full(6, 1e3), np.full(6, -1e3)  # position rows out of the way
+    q, qd, qdd = np.zeros(6), np.zeros(6), np.zeros(6)
+    worst = -np.inf
+    for k in range(6000):
+        lo, hi, lb, ub = joint_bounds(q, qd, qdd, upper_m, lower_m, v, a, j, DT, 0.0)
+        if k % 500 == 0:  # the compiled row is the module's velocity_bounds
+            ref = velocity_bounds(MotionState(q, qd, qdd), v, j, DT)
+            np.testing.assert_allclose(lo[1], ref[0], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(hi[1], ref[1], rtol=0, atol=1e-12)
+        worst = max(worst, float(np.max(lb - ub)))
+        phase = (k // 1500) % 4  # up, hold the edge, down, back
+        x = ub if phase in (0, 1) else lb
+        x = np.minimum(np.maximum(x, lb), ub) if np.all(lb <= ub) else x
+        qdd = (x - qd) / DT
+        q, qd = q + x * DT, x
+        assert np.all(np.abs(qd) <= v + 1e-12), k
+    assert worst <= 0.0, f"velocity bound inconsistent with the jerk row by {worst:.3g} rad/s"

@@ -12,18 +12,47 @@ come back as stale states, flagged ``"stalled"`` after ``stalled_after_s``).
 
 Commands: :meth:`~URRTDEBackend.send` calls ``RTDEControlInterface.servoJ(q, speed, acceleration, t,
 lookahead_time, gain)`` with the validated servo parameters (:class:`ServoConfig`: ``t`` in [0.002, 0.2] s,
-lookahead 0.03-0.2 s, gain 100-2000, REFERENCE §3) and :meth:`~URRTDEBackend.stop` calls ``servoStop``
-(then ``stopJ`` when ``servoStop`` cannot). Every ``False`` a ``ur-rtde`` call returns becomes an error: a
-protective/emergency stop if the safety bits say so, :class:`ConnectionLostError` if the control link is down,
-:class:`~ippo_ctrl.hardware.BackendError` otherwise. With ``control=False`` (or when no control interface
-could be connected) :meth:`send` and :meth:`stop` raise ``BackendError("... control interface not
-connected ...")``: a receive-only backend observes the arm and never claims to have stopped it.
+lookahead 0.03-0.2 s, gain 100-2000, REFERENCE §3). Every ``False`` a ``ur-rtde`` call returns becomes an
+error: a protective/emergency stop if the safety bits say so, :class:`ConnectionLostError` if the control link
+is down or the controller's outputs have stalled, :class:`~ippo_ctrl.hardware.BackendError` otherwise (the
+control script is not running). With ``control=False`` (or when no control interface could be connected)
+:meth:`send` and :meth:`stop` raise ``BackendError("... control interface not connected ...")``: a
+receive-only backend observes the arm and never claims to have stopped it.
+
+Stopping: :meth:`~URRTDEBackend.stop` calls ``servoStop(stop_deceleration_rad_s2)``, which in ``ur-rtde`` 1.6.5
+blocks until the control script reports the arm at rest. What was measured against ``hil.ur_sim`` shapes the
+rest:
+
+* after a lost link (a failed call, ``isConnected() == False`` on either interface) ``servoStop`` never
+  returns, so ``stop`` raises :class:`ConnectionLostError` without calling ``ur-rtde``; the robot must stop the
+  arm on its own (the control script keeps servoing the last target, so the arm comes to rest there; an RTDE
+  watchdog, if one was set, stops the program);
+* when the controller's outputs have stalled (no newer timestamp within ``stalled_after_s``), a ``servoStop``
+  would reach the robot but its "done" could not come back: it would block until ``ur-rtde``'s own receive
+  timeout (about 2 s), whose in-interface reconnect can then race the blocked call and crash the process (a
+  segmentation fault inside ``ur-rtde``). So ``stop`` brakes open-loop instead: ``servoJ`` targets from the last
+  command to rest, the fastest joint at ``stop_deceleration_rad_s2`` and all joints stopping together, one per
+  ``ServoConfig.time_s`` (non-blocking calls; they reach the robot when only its outputs stall), then raises
+  :class:`ConnectionLostError` saying the stop was not confirmed. After a stall of more than
+  :data:`OPEN_LOOP_BRAKE_MAX_STALL_S` it sends nothing;
+* the blocking calls (``servoStop``, ``stopJ``, ``disconnect``) run in a helper thread (``ur-rtde`` releases
+  the GIL in them) with ``stop_timeout_s``: one that does not return in time makes its interface *abandoned*
+  (never called again; kept referenced, since its call is still running) and raises
+  :class:`ConnectionLostError`;
+* when ``servoStop`` returns ``False``: if the robot reports a protective or emergency stop (waiting up to
+  :data:`SAFETY_SETTLE_S` for the receive interface to show it), its safety system has halted the arm and
+  ``stop`` returns; otherwise ``stopJ`` is sent as a best effort (it returns nothing to check in ``ur-rtde``
+  1.6) and ``stop`` raises the classified error.
 
 Reconnect policy: the backend never retries on its own. Every failure is raised to the caller (the
-:class:`~ippo_ctrl.hardware.ControlLoop` then ends the run and commands a stop). Calling :meth:`connect`
-again after a lost link or a stop throws away both interfaces and builds fresh ones (a fresh control
-interface uploads its URScript again, the ``reuploadScript`` of ``ur-rtde``; the arm must not be protective-
-or emergency-stopped, else ``connect`` raises), then reads the measured ``q``. The trajectory is re-seeded from
+:class:`~ippo_ctrl.hardware.ControlLoop` then ends the run and commands a stop), and after a
+:class:`ConnectionLostError` the interfaces are not used again. Calling :meth:`connect` again after a lost link
+or a stop throws away both interfaces and builds fresh ones (a fresh control interface uploads its URScript
+again; if a script still runs on the controller, ``ur-rtde`` stops it and uploads a new one; the arm must not
+be protective- or emergency-stopped, else ``connect`` raises), then reads the measured ``q``. (``ur-rtde``
+1.6.5 itself reconnects inside a live interface when its receive thread times out or its socket fails, and
+re-uploads the script there; the backend cannot switch that off, so it treats every such event, a failed call
+or ``isConnected() == False``, as the end of those interfaces.) The trajectory is re-seeded from
 that measured state: the first :meth:`send` after a ``connect`` must lie within ``reseed_tolerance_rad`` [rad]
 of it on every joint (else ``BackendError``), so a controller that kept integrating its own old command
 cannot make the arm jump. ``ControlLoop.start`` resets the controller from the first state read, which
@@ -36,6 +65,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -45,7 +75,7 @@ import numpy as np
 
 from ippo_ctrl.controller import JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError
-from ippo_ctrl.hardware.backend import Backend, BackendHealth
+from ippo_ctrl.hardware.backend import Backend, BackendHealth, brake_step
 from ippo_ctrl.hardware.errors import BackendError, ConnectionLostError, ProtectiveStopError
 
 #: ``safety_status_bits`` bit of a protective stop.
@@ -56,6 +86,17 @@ EMERGENCY_STOP_BITS = (5, 6, 7)
 N_JOINTS = 6
 
 NOT_CONNECTED = "control interface not connected"
+#: How long [s] a False from the control interface waits for the receive interface to show a safety stop
+#: before it is classified otherwise (10 packages at 500 Hz).
+SAFETY_SETTLE_S = 0.02
+#: A stop on outputs stalled for longer than this [s] sends nothing at all: ur-rtde's own receive timeout
+#: (about 2 s in 1.6.5) is near, after which it reconnects inside the interface, and a call into the interface
+#: while it does can crash the process (seen against hil.ur_sim: a segmentation fault in ur-rtde's reconnect).
+OPEN_LOOP_BRAKE_MAX_STALL_S = 1.0
+
+#: ur-rtde interfaces whose blocking call did not return within ``stop_timeout_s``: never used again, but kept
+#: referenced so that each object outlives the call still running inside it.
+_ABANDONED: list[Any] = []
 
 
 class EmergencyStopError(ProtectiveStopError):
@@ -136,6 +177,8 @@ class URRTDEBackend(Backend):
             ``rtde_receive.RTDEReceiveInterface``, imported on connect); for tests.
         control_factory: Builds the control interface likewise (default ``rtde_control.RTDEControlInterface``).
         clock: Wall clock [s] for the stall timers (``time.monotonic``).
+        stop_timeout_s: Longest wait [s] for each blocking ``ur-rtde`` call of :meth:`stop` and :meth:`close`
+            (``servoStop``, ``stopJ``, ``disconnect``); see the module docs.
     """
 
     def __init__(
@@ -150,6 +193,7 @@ class URRTDEBackend(Backend):
         receive_factory: Callable[[str, float], Any] | None = None,
         control_factory: Callable[[str, float], Any] | None = None,
         clock: Callable[[], float] = time.monotonic,
+        stop_timeout_s: float = 5.0,
     ) -> None:
         if not isinstance(host, str) or not host:
             raise ConfigurationError(f"host must be a non-empty string. Got: {host!r}")
@@ -166,12 +210,15 @@ class URRTDEBackend(Backend):
             )
         if not (_finite(reseed_tolerance_rad) and reseed_tolerance_rad > 0):
             raise ConfigurationError(f"reseed_tolerance_rad must be a finite number > 0. Got: {reseed_tolerance_rad!r}")
+        if not (_finite(stop_timeout_s) and stop_timeout_s > 0):
+            raise ConfigurationError(f"stop_timeout_s must be a finite number > 0 [s]. Got: {stop_timeout_s!r}")
         self.host = host
         self.frequency = float(frequency)
         self.use_control = bool(control)
         self.stalled_after_s = float(stalled_after_s)
         self.lost_after_s = float(lost_after_s)
         self.reseed_tolerance_rad = float(reseed_tolerance_rad)
+        self.stop_timeout_s = float(stop_timeout_s)
         self._receive_factory = receive_factory
         self._control_factory = control_factory
         self._clock = clock
@@ -182,6 +229,7 @@ class URRTDEBackend(Backend):
         self._safety = ""  # "protective_stop", "emergency_stop" or ""
         self._streaming = False
         self._seed_q: np.ndarray | None = None
+        self._last_sent: tuple[np.ndarray, np.ndarray | None] | None = None  # (q, qd) of the last servoJ
         self._last_t: float | None = None
         self._last_change_s = 0.0
         self._last_state: RobotState | None = None
@@ -202,6 +250,91 @@ class URRTDEBackend(Backend):
         except RuntimeError as exc:
             raise self._fail(ConnectionLostError(f"UR {self.host}: {what} failed: {exc}")) from exc
 
+    def _bounded(self, what: str, fn: Callable[..., Any], *args: object) -> Any:
+        """Call a blocking ur-rtde method in a helper thread and wait at most ``stop_timeout_s``. A call that does
+        not return in time abandons its interface (see the module docs) and raises ConnectionLostError; its
+        RuntimeError is a lost link, as in :meth:`_call`."""
+        outcome: dict[str, Any] = {}
+
+        def run() -> None:
+            try:
+                outcome["value"] = fn(*args)
+            except BaseException as exc:  # handed to the caller's thread
+                outcome["error"] = exc
+
+        thread = threading.Thread(target=run, name=f"ur_rtde-{what}", daemon=True)
+        thread.start()
+        thread.join(self.stop_timeout_s)
+        if thread.is_alive():
+            iface = getattr(fn, "__self__", None)
+            _ABANDONED.append(iface)
+            if iface is self._ctrl:
+                self._ctrl = None
+            if iface is self._rx:
+                self._rx = None
+            msg = f"UR {self.host}: {what} did not return within {self.stop_timeout_s} s (interface abandoned)"
+            raise self._fail(ConnectionLostError(msg))
+        error = outcome.get("error")
+        if isinstance(error, RuntimeError):
+            raise self._fail(ConnectionLostError(f"UR {self.host}: {what} failed: {error}")) from error
+        if error is not None:
+            raise error
+        return outcome.get("value")
+
+    def _await_outputs(self, timeout_s: float) -> float:
+        """Wait up to ``timeout_s`` [s] (wall time) for a controller timestamp newer than the last one read;
+        returns 0 when one came, else how long [s] the outputs have stalled."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            stalled = self._outputs_stalled()
+            if stalled == 0.0 or time.monotonic() >= deadline:
+                return stalled
+            time.sleep(0.001)
+
+    def _brake_open_loop(self) -> int:
+        """Stream servoJ targets from the last command (q, qd) to rest, the fastest joint at
+        ``stop_deceleration_rad_s2`` and all stopping together, one per ``ServoConfig.time_s``, without
+        feedback; returns how many were sent (0 without a last command or when servoJ refuses)."""
+        if self._last_sent is None or self._last_sent[1] is None or self._ctrl is None:
+            return 0
+        q, qd = self._last_sent[0].copy(), self._last_sent[1].copy()
+        s = self.servo
+        lead = float(np.max(np.abs(qd)))
+        if lead == 0.0:
+            return 0
+        deceleration = s.stop_deceleration_rad_s2 * np.abs(qd) / lead
+        sent, next_t = 0, time.perf_counter()
+        while np.any(qd):
+            q, qd = brake_step(q, qd, deceleration, s.time_s)
+            args = (q.tolist(), s.speed_rad_s, s.acceleration_rad_s2, s.time_s, s.lookahead_time_s, s.gain)
+            if not self._call("servoJ", self._ctrl.servoJ, *args):
+                break
+            sent += 1
+            next_t += s.time_s
+            time.sleep(max(0.0, next_t - time.perf_counter()))
+        return sent
+
+    def _safety_stopped(self, settle_s: float = 0.0) -> str:
+        """``"protective_stop"``, ``"emergency_stop"`` or '' from the safety bits (never raises). With
+        ``settle_s`` > 0 [s], a normal answer is checked again on the receive interface's newer packages for up
+        to that long: the control and receive interfaces have separate RTDE connections, so the control
+        interface can see a stopped script a few packages before the receive interface sees the stop's bits."""
+        deadline = time.monotonic() + settle_s  # wall time even when a test gives the backend its own clock
+        while True:
+            with contextlib.suppress(Exception):
+                self._check_safety()
+            if self._safety or time.monotonic() >= deadline:
+                return self._safety
+            time.sleep(0.001)
+
+    def _outputs_stalled(self) -> float:
+        """How long [s] the controller's timestamp has not advanced (0 when it has since the last read)."""
+        with contextlib.suppress(Exception):
+            t = float(self._rx.getTimestamp())
+            if self._last_t is None or t > self._last_t:
+                return 0.0
+        return max(0.0, self._clock() - self._last_change_s)
+
     def _check_safety(self) -> None:
         bits = int(self._call("getSafetyStatusBits", self._rx.getSafetyStatusBits))
         if any(bits & (1 << b) for b in EMERGENCY_STOP_BITS):
@@ -216,7 +349,7 @@ class URRTDEBackend(Backend):
         for iface in (self._ctrl, self._rx):
             if iface is not None:
                 with contextlib.suppress(Exception):  # the link may be gone already; we are discarding it
-                    iface.disconnect()
+                    self._bounded("disconnect", iface.disconnect)
         self._ctrl = self._rx = None
 
     # -- Backend ------------------------------------------------------------------------------------------------
@@ -233,6 +366,7 @@ class URRTDEBackend(Backend):
             return
         self._disconnect()
         self._connected = self._lost = self._streaming = False
+        self._last_sent = None
         make_rx = self._receive_factory or _import_receive()
         try:
             self._rx = make_rx(self.host, self.frequency)
@@ -263,6 +397,8 @@ class URRTDEBackend(Backend):
             raise self._fail(ConnectionLostError(f"UR {self.host}: not connected (call connect() first)"))
         if not self._call("isConnected", self._rx.isConnected):
             raise self._fail(ConnectionLostError(f"UR {self.host}: the RTDE connection is lost"))
+        if self._ctrl is not None and not self._call("isConnected", self._ctrl.isConnected):
+            raise self._fail(ConnectionLostError(f"UR {self.host}: the RTDE control connection is lost"))
         self._check_safety()
         t = float(self._call("getTimestamp", self._rx.getTimestamp))
         q = np.array(self._call("getActualQ", self._rx.getActualQ), dtype=float)
@@ -282,15 +418,18 @@ class URRTDEBackend(Backend):
         return self._last_state
 
     def _control_error(self, what: str) -> BackendError:
-        """Why a control call returned False: a stop, a lost link, or else a refusal."""
-        with contextlib.suppress(ProtectiveStopError):
-            self._check_safety()
-        if self._safety == "emergency_stop":
+        """Why a control call returned False: a stop, a lost link, stalled outputs, or else a refusal."""
+        safety = self._safety_stopped(SAFETY_SETTLE_S)
+        if safety == "emergency_stop":
             return self._fail(EmergencyStopError(f"UR {self.host}: {what} returned False (emergency stop)"))
-        if self._safety == "protective_stop":
+        if safety == "protective_stop":
             return self._fail(ProtectiveStopError(f"UR {self.host}: {what} returned False (protective stop)"))
-        if not self._call("isConnected", self._ctrl.isConnected):
+        if self._ctrl is None or not self._call("isConnected", self._ctrl.isConnected):
             return self._fail(ConnectionLostError(f"UR {self.host}: {what} returned False (control link lost)"))
+        stalled = self._outputs_stalled()
+        if stalled > self.stalled_after_s:
+            msg = f"UR {self.host}: {what} returned False (the controller's outputs stalled for {stalled:.3f} s)"
+            return self._fail(ConnectionLostError(msg))
         return self._fail(BackendError(f"UR {self.host}: {what} returned False (control script not running?)"))
 
     def send(self, command: JointCommand) -> None:
@@ -312,18 +451,52 @@ class URRTDEBackend(Backend):
             raise self._control_error("servoJ")
         self._seed_q = None
         self._streaming = True
+        qd = np.asarray(getattr(command, "qd", np.zeros(N_JOINTS)), dtype=float)
+        self._last_sent = (q.copy(), qd.copy() if qd.shape == (N_JOINTS,) and np.all(np.isfinite(qd)) else None)
         self._sends += 1
 
     def stop(self) -> None:
-        """``servoStop`` (``stopJ`` if that fails) at ``stop_deceleration_rad_s2``; raises when it cannot reach
-        the arm (no control interface, a lost link): the robot's own watchdog must then stop it."""
+        """``servoStop`` at ``stop_deceleration_rad_s2``, blocking until the arm is at rest; see "Stopping" in
+        the module docs. Raises when the stop cannot be confirmed (no control interface, a lost link, stalled
+        outputs, a control script that is not running); returns without error when the robot's safety system
+        has halted the arm already (protective or emergency stop)."""
         self._stops += 1
         if self._ctrl is None:
             raise self._fail(BackendError(f"UR {self.host}: {NOT_CONNECTED}: stop cannot reach the robot"))
+        if self._lost or not self._connected:
+            raise self._fail(ConnectionLostError(f"UR {self.host}: the link is lost: stop cannot reach the robot"))
+        ctrl_up = self._call("isConnected", self._ctrl.isConnected)
+        rx_up = self._rx is not None and self._call("isConnected", self._rx.isConnected)
+        if not (ctrl_up and rx_up):
+            link = "control" if not ctrl_up else "receive"
+            msg = f"UR {self.host}: the {link} link is lost: stop cannot reach the robot"
+            raise self._fail(ConnectionLostError(msg))
         decel = self.servo.stop_deceleration_rad_s2
-        if self._call("servoStop", self._ctrl.servoStop, decel) is False:
-            self._call("stopJ", self._ctrl.stopJ, decel)  # returns None in ur-rtde 1.6
+        stalled = self._await_outputs(self.stalled_after_s)
+        if stalled > 0.0:
+            targets = self._brake_open_loop() if stalled < OPEN_LOOP_BRAKE_MAX_STALL_S else 0
+            self._streaming = False
+            how = (
+                f"braked open-loop instead: {targets} servoJ targets from the last command to rest at {decel} rad/s^2"
+                if targets
+                else "no command sent (the arm holds the last servoJ target)"
+            )
+            msg = (
+                f"UR {self.host}: the controller's outputs stalled for {stalled:.3f} s: servoStop cannot be "
+                f"confirmed (ur-rtde would block until its receive timeout, then reconnect on its own); {how}; "
+                "not confirmed"
+            )
+            raise self._fail(ConnectionLostError(msg))
+        if self._bounded("servoStop", self._ctrl.servoStop, decel) is not False:
+            self._streaming = False
+            return
+        if self._safety_stopped(SAFETY_SETTLE_S):
+            self._streaming = False  # the safety system has halted the arm: nothing is left to stop
+            return
+        if self._ctrl is not None and self._call("isConnected", self._ctrl.isConnected):
+            self._bounded("stopJ", self._ctrl.stopJ, decel)  # best effort; returns None in ur-rtde 1.6
         self._streaming = False
+        raise self._control_error("servoStop")
 
     def close(self) -> None:
         """Stop the arm if it was streaming (an error there is recorded, not raised), then disconnect."""

@@ -19,6 +19,17 @@ from numba import njit
 
 
 @njit(cache=True)
+def _ramp_room(gap: float, w: float) -> float:
+    """The largest velocity step ``u`` [rad/s] toward a limit ``gap`` away that leaves room to ramp the
+    acceleration ``u / dt`` down at the jerk limit ``j``: ``u + u^2 / (2 w) <= gap`` with ``w = j dt^2``, i.e.
+    ``u = 2 gap / (1 + sqrt(1 + 2 gap / w))``; past the limit (``gap < 0``) ``u = gap``, back toward it. See
+    :func:`ippo_ctrl.safety.velocity_limit.velocity_bounds`."""
+    if gap <= 0.0:
+        return gap
+    return 2.0 * gap / (1.0 + math.sqrt(1.0 + 2.0 * gap / w))
+
+
+@njit(cache=True)
 def joint_bounds(
     q: np.ndarray,
     qd: np.ndarray,
@@ -45,10 +56,9 @@ def joint_bounds(
         room_lo = max(q[i] - lower_m[i], 0.0)
         hi[0, i] = min(room_up / dt, math.sqrt(at * at + 2.0 * a * room_up) - at)
         lo[0, i] = -min(room_lo / dt, math.sqrt(at * at + 2.0 * a * room_lo) - at)
-        c = a / (2.0 * j_max[i] * dt)
         v = v_max[i]
-        hi[1, i] = min(v, (v + c * qd[i]) / (1.0 + c))
-        lo[1, i] = max(-v, -(v - c * qd[i]) / (1.0 + c))
+        hi[1, i] = qd[i] + _ramp_room(v - qd[i], j_max[i] * dt * dt)
+        lo[1, i] = qd[i] - _ramp_room(v + qd[i], j_max[i] * dt * dt)
         step = a * dt
         hi[2, i] = qd[i] + step
         lo[2, i] = qd[i] - step

@@ -7,25 +7,31 @@ import numpy as np
 from ippo_ctrl.safety.constraint import Constraint, MotionState, box
 
 
-def velocity_limit(
-    state: MotionState, v_max: np.ndarray, a_max: np.ndarray, j_max: np.ndarray, dt_s: float
-) -> Constraint:
+def velocity_limit(state: MotionState, v_max: np.ndarray, j_max: np.ndarray, dt_s: float) -> Constraint:
     """``|x| <= v_max`` and, accelerating toward the limit, room to ramp the acceleration down at the jerk limit.
 
     A joint at velocity ``x`` with acceleration ``a' = (x - qd) / dt >= 0`` still gains ``a'^2 / (2 j)`` while
-    its acceleration ramps to zero; with ``a' <= a_max`` that is at most ``a' a_max / (2 j)``, so
-    ``x + (x - qd) c <= v_max`` with ``c = a_max / (2 j dt)``, i.e. ``(1 + c) x <= v_max + c qd``, and the
-    mirror image for the lower bound. Units: [rad/s], [rad/s^2], [rad/s^3], [s].
+    its acceleration ramps to zero at jerk ``j``, so ``x + a'^2 / (2 j) <= v_max``: with ``u = x - qd``,
+    ``u + u^2 / (2 j dt^2) <= v_max - qd``, solved for the largest ``u``; the mirror image for the lower bound.
+    This set is invariant under the jerk row: from its edge, ramping the acceleration down by ``j dt`` in the
+    next cycle lands ``j dt^2 / 2`` inside it, so the velocity, acceleration and jerk bounds never exclude each
+    other. (The linear bound this replaced, ``a'^2 <= a' a_max``, was not invariant: accelerating at more than
+    ``a_max / 2`` into the limit it let the velocity and jerk bounds cross, by up to 4e-4 rad/s.)
+    Units: [rad/s], [rad/s^2], [rad/s^3], [s].
     """
-    return box(*velocity_bounds(state, v_max, a_max, j_max, dt_s))
+    return box(*velocity_bounds(state, v_max, j_max, dt_s))
 
 
 def velocity_bounds(
-    state: MotionState, v_max: np.ndarray, a_max: np.ndarray, j_max: np.ndarray, dt_s: float
+    state: MotionState, v_max: np.ndarray, j_max: np.ndarray, dt_s: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`velocity_limit` as per-joint bounds ``(lo, hi)`` on ``x`` [rad/s]: what the filter stacks."""
-    c = a_max / (2.0 * j_max * dt_s)
-    # (1 + c) x <= v_max + c qd, divided by (1 + c) > 0; with |x| <= v_max.
-    hi = np.minimum(v_max, (v_max + c * state.qd) / (1.0 + c))
-    lo = np.maximum(-v_max, -(v_max - c * state.qd) / (1.0 + c))
-    return lo, hi
+    w = j_max * dt_s * dt_s
+    return state.qd - _ramp_room(v_max + state.qd, w), state.qd + _ramp_room(v_max - state.qd, w)
+
+
+def _ramp_room(gap: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Largest ``u`` with ``u + u^2 / (2 w) <= gap`` for ``gap > 0`` (``2 gap / (1 + sqrt(1 + 2 gap / w))``),
+    else ``gap``."""
+    positive = np.maximum(gap, 0.0)
+    return np.where(gap > 0.0, 2.0 * positive / (1.0 + np.sqrt(1.0 + 2.0 * positive / w)), gap)
