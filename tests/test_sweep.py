@@ -181,3 +181,27 @@ def test_sweep_resumes_after_kill_without_redoing_finished_runs(tmp_path: Path) 
         timeout=60,
     )
     assert "2 finished, 0 to run" in again.stdout
+
+
+def test_a_baseline_continues_from_its_checkpoint(tmp_path: Path) -> None:
+    pytest.importorskip("stable_baselines3")
+    from ippo_ctrl.experiments.baselines import train_sb3
+
+    grid = load_grid(_grid_file(tmp_path))
+    task = grid.tasks[0]
+    settings = {"net_arch": [32, 32], "learning_starts": 50, "batch_size": 32}
+    out = tmp_path / "sac"
+    _, first = train_sb3(
+        "sac", task.env_id, task.env_kwargs, 300, 0, out, settings, log_every=100, checkpoint_every=100
+    )
+    assert first["steps"] == 300 and first["resumed_from"] == 0
+    assert json.loads((out / "checkpoint.json").read_text())["steps"] == 300
+    assert (out / "replay_buffer.pkl").is_file() and (out / "checkpoint.zip").is_file()
+    policy, second = train_sb3(
+        "sac", task.env_id, task.env_kwargs, 500, 0, out, settings, log_every=100, checkpoint_every=100
+    )
+    assert second["steps"] == 500 and second["resumed_from"] == 300
+    assert second["wall_time_s"] > first["wall_time_s"]  # summed over both attempts
+    assert policy.model.replay_buffer.size() == 500  # the buffer came back: 300 old + 200 new transitions
+    steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [100, 200, 300, 400, 500]  # one curve, continued, no row twice

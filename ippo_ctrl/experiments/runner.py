@@ -2,9 +2,9 @@
 
 A run's folder is ``<grid out>/runs/<run id>/``. ``result.json`` is written last, atomically (written to a
 temporary name, then renamed), so its presence means the run finished: the sweep never redoes such a run. A run
-killed before that starts again when the sweep resumes: our trainer continues from its last checkpoint
-(``train/checkpoint.pt``), a baseline restarts from scratch. ``attempts.jsonl`` gets one line per start, so a
-resumed sweep can be checked for redone work.
+killed before that starts again when the sweep resumes, from its last checkpoint: our trainer's
+(``train/checkpoint.pt``, every 50,000 steps here) or a baseline's (``train/checkpoint.json``, every 20,000
+steps). ``attempts.jsonl`` gets one line per start, so a resumed sweep can be checked for redone work.
 """
 
 from __future__ import annotations

@@ -7,7 +7,8 @@ grid's output folder on a shared file system).
 
 Resuming: a run whose ``result.json`` exists is finished and never redone; everything else is submitted. Kill
 the sweep at any point (Ctrl-C, SIGKILL, a crashed node) and start it again with the same file: finished runs
-stay, an interrupted run of our trainer continues from its checkpoint, an interrupted baseline starts over.
+stay, an interrupted run continues from its last checkpoint (our trainer's every 50,000 steps, a
+baseline's every 20,000).
 A run that raises is reported (``failures`` in the results) and the others go on.
 
 Output, in the grid's ``out`` folder: ``runs/<run id>/`` per run, ``results.json`` (every finished run, the
