@@ -155,7 +155,12 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     if args.report_only:
         data = aggregate(grid)
     else:
-        data = run_sweep(grid, address=args.address, num_cpus=args.num_cpus, progress=not args.no_progress)
+        try:
+            data = run_sweep(grid, address=args.address, num_cpus=args.num_cpus, progress=not args.no_progress)
+        except KeyboardInterrupt:
+            left = len(pending_runs(grid))
+            print(f"interrupted: {total - left} of {total} runs finished; run the same command again to resume")
+            return 130
     failed = len(data["failures"])
     print(f"finished {data['finished']} of {data['cells']}; {failed} failed; wrote {grid.out / 'results.json'}")
     for run_id, reason in data["failures"].items():
