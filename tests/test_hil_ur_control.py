@@ -42,6 +42,7 @@ from hil.ur_sim import (
 )
 from ippo_ctrl.closed_loop import scene_for_seed
 from ippo_ctrl.controller import Controller, ControllerConfig, JointCommand
+from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.hardware import (
     BackendError,
     ConnectionLostError,
@@ -417,4 +418,38 @@ def test_stalled_outputs_mid_motion(controller: Controller, scene, sim) -> None:
         np.testing.assert_allclose(sim.state()[0], q, atol=1e-9, rtol=0)  # type: ignore[index]
     finally:
         sim.stall(False)
+        backend.close()
+
+
+def test_rtde_watchdog_stops_the_arm_when_the_pc_goes_silent(controller: Controller, scene, sim) -> None:
+    with pytest.raises(ConfigurationError, match="watchdog_hz"):
+        URRTDEBackend(sim.host, watchdog_hz=0.0)
+    backend = RecordingURBackend(sim.host, watchdog_hz=20.0)
+    try:
+        # A normal run: armed by the first command, fed by the stream, relaxed for the final servoStop.
+        result = loop_for(controller, backend).run(max_cycles=300)
+        assert result.outcome == "completed" and result.stop_sent and result.stop_error == "", result
+        status = sim.program_status()
+        assert status["watchdog_period_s"] == pytest.approx(10.0) and sim.program_running()  # type: ignore[index]
+
+        # The PC hangs for 0.3 s mid-motion (here: inside the loop's callback): the robot's watchdog (1/20 s)
+        # stops the program and the arm; the loop surfaces the failed stop and ends cleanly.
+        scripts, first_run = sim.scripts_received(), len(backend.sent)
+
+        def hang(cycle: LoopCycle) -> bool:
+            if cycle.index == FAULT_CYCLE:
+                time.sleep(0.3)
+            return False
+
+        result = loop_for(controller, backend).run(duration_s=4.0, until=hang)
+        assert result.outcome == "backend_error" and isinstance(result.exception, BackendError), result
+        assert "servoJ returned False: the control program has ended (the RTDE watchdog" in result.reason
+        assert not result.stop_sent and "the RTDE watchdog" in result.stop_error, result.stop_error
+        assert "RTDE watchdog" in str(sim.program_status()["end_reason"])  # type: ignore[index]
+        wait_for(lambda: arm_at_rest(sim), what="the arm at rest after the watchdog")
+        assert len(backend.sent) - first_run > FAULT_CYCLE  # it was moving when the PC hung
+        assert_commands_within_limits(backend.sent[first_run:], controller.limits, controller.dt_s)
+        backend.connect()  # the program ended: a fresh upload
+        assert sim.scripts_received() == scripts + 1 and sim.program_running()
+    finally:
         backend.close()

@@ -25,8 +25,8 @@ rest:
 
 * after a lost link (a failed call, ``isConnected() == False`` on either interface) ``servoStop`` never
   returns, so ``stop`` raises :class:`ConnectionLostError` without calling ``ur-rtde``; the robot must stop the
-  arm on its own (the control script keeps servoing the last target, so the arm comes to rest there; an RTDE
-  watchdog, if one was set, stops the program);
+  arm on its own (the control script keeps servoing the last target, so the arm comes to rest there; with
+  ``watchdog_hz`` the RTDE watchdog also ends the program);
 * when the controller's outputs have stalled (no newer timestamp within ``stalled_after_s``), a ``servoStop``
   would reach the robot but its "done" could not come back: it would block until ``ur-rtde``'s own receive
   timeout (about 2 s), whose in-interface reconnect can then race the blocked call and crash the process (a
@@ -93,6 +93,10 @@ SAFETY_SETTLE_S = 0.02
 #: (about 2 s in 1.6.5) is near, after which it reconnects inside the interface, and a call into the interface
 #: while it does can crash the process (seen against hil.ur_sim: a segmentation fault in ur-rtde's reconnect).
 OPEN_LOOP_BRAKE_MAX_STALL_S = 1.0
+
+#: The watchdog frequency [Hz] a stop leaves set (see ``URRTDEBackend(watchdog_hz=...)``): 10 s for the
+#: blocking servoStop and the pause until the next run.
+WATCHDOG_IDLE_HZ = 0.1
 
 #: ur-rtde interfaces whose blocking call did not return within ``stop_timeout_s``: never used again, but kept
 #: referenced so that each object outlives the call still running inside it.
@@ -179,6 +183,13 @@ class URRTDEBackend(Backend):
         clock: Wall clock [s] for the stall timers (``time.monotonic``).
         stop_timeout_s: Longest wait [s] for each blocking ``ur-rtde`` call of :meth:`stop` and :meth:`close`
             (``servoStop``, ``stopJ``, ``disconnect``); see the module docs.
+        watchdog_hz: The RTDE watchdog (``setWatchdog``), off with ``None`` (default). With a value, the first
+            :meth:`send` of a stream arms it: from then on the robot stops its control program, and with it the
+            arm, when no command arrives for ``1 / watchdog_hz`` s (a PC that hangs or dies mid-motion).
+            Arming is one blocking round trip (a few ms: the first cycle of a run may miss its deadline).
+            :meth:`stop` relaxes it to :data:`WATCHDOG_IDLE_HZ` before its blocking ``servoStop``, during which
+            no commands flow; after that period without a run the program ends, and the next :meth:`connect`
+            uploads it again.
     """
 
     def __init__(
@@ -194,6 +205,7 @@ class URRTDEBackend(Backend):
         control_factory: Callable[[str, float], Any] | None = None,
         clock: Callable[[], float] = time.monotonic,
         stop_timeout_s: float = 5.0,
+        watchdog_hz: float | None = None,
     ) -> None:
         if not isinstance(host, str) or not host:
             raise ConfigurationError(f"host must be a non-empty string. Got: {host!r}")
@@ -219,6 +231,12 @@ class URRTDEBackend(Backend):
         self.lost_after_s = float(lost_after_s)
         self.reseed_tolerance_rad = float(reseed_tolerance_rad)
         self.stop_timeout_s = float(stop_timeout_s)
+        if watchdog_hz is not None and not (_finite(watchdog_hz) and watchdog_hz > WATCHDOG_IDLE_HZ):
+            raise ConfigurationError(
+                f"watchdog_hz must be None or a finite number > {WATCHDOG_IDLE_HZ} [Hz]. Got: {watchdog_hz!r}"
+            )
+        self.watchdog_hz = None if watchdog_hz is None else float(watchdog_hz)
+        self._watchdog_armed = False
         self._receive_factory = receive_factory
         self._control_factory = control_factory
         self._clock = clock
@@ -361,11 +379,12 @@ class URRTDEBackend(Backend):
 
     def connect(self) -> None:
         """Build fresh interfaces (see the reconnect policy in the module docs) and read the measured ``q``
-        that the first command must start from. Idempotent while the link is up and the arm not stopped."""
-        if self._connected and not self._lost and not self._safety:
+        that the first command must start from. Idempotent while the link is up, the arm not stopped and the
+        control program running (with the watchdog it ends after a pause between runs)."""
+        if self._connected and not self._lost and not self._safety and not self._program_ended():
             return
         self._disconnect()
-        self._connected = self._lost = self._streaming = False
+        self._connected = self._lost = self._streaming = self._watchdog_armed = False
         self._last_sent = None
         make_rx = self._receive_factory or _import_receive()
         try:
@@ -390,6 +409,12 @@ class URRTDEBackend(Backend):
         self._last_change_s = self._clock()
         self._seed_q = self.read_state().q.copy()
         self._reads -= 1  # the seed read is not the caller's
+
+    def _program_ended(self) -> bool:
+        """With the watchdog: whether the control program has ended (the watchdog fired after a run)."""
+        if self.watchdog_hz is None or self._ctrl is None:
+            return False
+        return not self._call("isProgramRunning", self._ctrl.isProgramRunning)
 
     def read_state(self) -> RobotState:
         """The newest state (q [rad], qd [rad/s], controller time t [s]); raises on a stop or a lost link."""
@@ -430,6 +455,11 @@ class URRTDEBackend(Backend):
         if stalled > self.stalled_after_s:
             msg = f"UR {self.host}: {what} returned False (the controller's outputs stalled for {stalled:.3f} s)"
             return self._fail(ConnectionLostError(msg))
+        if self.watchdog_hz is not None and self._program_ended():
+            period = 1.0 / self.watchdog_hz
+            msg = f"UR {self.host}: {what} returned False: the control program has ended (the RTDE watchdog ends it"
+            msg += f" after {period:.3g} s without a command; connect() uploads it again)"
+            return self._fail(BackendError(msg))
         return self._fail(BackendError(f"UR {self.host}: {what} returned False (control script not running?)"))
 
     def send(self, command: JointCommand) -> None:
@@ -445,6 +475,10 @@ class URRTDEBackend(Backend):
         if q.shape != (N_JOINTS,) or not np.all(np.isfinite(q)):
             raise self._fail(BackendError(f"UR {self.host}: command must be 6 finite values [rad]. Got: {q.tolist()}"))
         self._check_reseed(q, self._seed_q, self.reseed_tolerance_rad, f"UR {self.host}")
+        if self.watchdog_hz is not None and not self._watchdog_armed:
+            if not self._call("setWatchdog", self._ctrl.setWatchdog, self.watchdog_hz):
+                raise self._control_error("setWatchdog")
+            self._watchdog_armed = True
         s = self.servo
         args = (q.tolist(), s.speed_rad_s, s.acceleration_rad_s2, s.time_s, s.lookahead_time_s, s.gain)
         if not self._call("servoJ", self._ctrl.servoJ, *args):
@@ -487,6 +521,9 @@ class URRTDEBackend(Backend):
                 "not confirmed"
             )
             raise self._fail(ConnectionLostError(msg))
+        if self._watchdog_armed:  # no commands flow during the blocking servoStop
+            self._watchdog_armed = False
+            self._bounded("setWatchdog", self._ctrl.setWatchdog, WATCHDOG_IDLE_HZ)
         if self._bounded("servoStop", self._ctrl.servoStop, decel) is not False:
             self._streaming = False
             return
