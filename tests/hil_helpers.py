@@ -5,12 +5,16 @@ from __future__ import annotations
 import random
 import socket
 from collections.abc import Sequence
+from typing import Any, TypeVar
 
 import numpy as np
 import pytest
 
 from ippo_ctrl.controller import JointCommand
+from ippo_ctrl.hardware import Backend
 from ippo_ctrl.robot.model import JointLimits
+
+B = TypeVar("B", bound=Backend)
 
 #: The ports ur-rtde 1.6.5 dials, fixed: RTDE, dashboard, script upload (the control interface needs all three).
 UR_RTDE_PORTS = (30004, 29999, 30003)
@@ -38,10 +42,10 @@ def _port_free(host: str, port: int) -> bool:
 
 
 def assert_commands_within_limits(
-    commands: Sequence[JointCommand], limits: JointLimits, dt_s: float, rtol: float = 1e-6
+    commands: Sequence[JointCommand], limits: JointLimits, dt_s: float, rtol: float = 1e-6, jerk: bool = True
 ) -> None:
     """Every command within the position range, the velocity and acceleration limits; consecutive ones no
-    further apart than the velocity, acceleration and jerk limits allow in one cycle ``dt_s`` [s]."""
+    further apart than the velocity, acceleration and (with ``jerk``) jerk limits allow in one cycle ``dt_s``."""
     assert commands, "no command was sent"
     q = np.array([c.q for c in commands])
     qd = np.array([c.qd for c in commands])
@@ -52,4 +56,21 @@ def assert_commands_within_limits(
     assert np.all(np.abs(qdd) <= limits.acceleration * (1 + rtol))
     assert np.all(np.abs(np.diff(q, axis=0)) <= limits.velocity * dt_s * (1 + rtol) + 1e-12)
     assert np.all(np.abs(np.diff(qd, axis=0)) <= limits.acceleration * dt_s * (1 + rtol) + 1e-12)
-    assert np.all(np.abs(np.diff(qdd, axis=0)) <= limits.jerk * dt_s * (1 + rtol) + 1e-12)
+    if jerk:
+        assert np.all(np.abs(np.diff(qdd, axis=0)) <= limits.jerk * dt_s * (1 + rtol) + 1e-12)
+
+
+def recording(backend_class: type[B]) -> type[B]:
+    """A subclass of ``backend_class`` that keeps every command it accepted in ``.sent``."""
+
+    class Recording(backend_class):  # type: ignore[valid-type,misc]
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            super().__init__(*args, **kwargs)
+            self.sent: list[JointCommand] = []
+
+        def send(self, command: JointCommand) -> None:
+            super().send(command)
+            self.sent.append(command)
+
+    Recording.__name__ = Recording.__qualname__ = f"Recording{backend_class.__name__}"
+    return Recording

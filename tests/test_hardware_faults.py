@@ -45,16 +45,14 @@ from ippo_ctrl.hardware import (
     SimulatedClock,
     URRTDEBackend,
 )
-from ippo_ctrl.robot.model import JointLimits
 from ippo_ctrl.scene import START_Q
-from tests.hil_helpers import free_loopback_host
+from tests.hil_helpers import assert_commands_within_limits, free_loopback_host, recording
 
 POLICY = "ur5e_reach_obstacles"
 #: Slides along an obstacle at the 20 mm clearance (as in test_hardware_loop).
 SEED = 1001
 #: The cycle after which faults are injected: 0.3 s into the reach, the arm moving at ~0.6 rad/s.
 FAULT_CYCLE = 150
-RTOL = 1e-6
 NODES = (1, 2, 3, 4, 5, 6)
 #: Stop bits of UR's safety_status_bits (protective stop 2, emergency stops 5-7).
 UR_STOP_BITS = (1 << 2) | (1 << 5) | (1 << 6) | (1 << 7)
@@ -81,22 +79,6 @@ def wait_for(predicate: Callable[[], bool], timeout_s: float = 3.0, what: str = 
         time.sleep(0.0005)
 
 
-def assert_within_limits(commands: list[JointCommand], limits: JointLimits, dt_s: float) -> None:
-    """Every command within the range, the velocity and acceleration limits; consecutive ones no further
-    apart than the velocity, acceleration and jerk limits allow in one cycle."""
-    assert commands, "no command was sent"
-    q = np.array([c.q for c in commands])
-    qd = np.array([c.qd for c in commands])
-    qdd = np.array([c.qdd for c in commands])
-    assert np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.all(np.isfinite(qdd))
-    assert np.all(q >= limits.lower) and np.all(q <= limits.upper)
-    assert np.all(np.abs(qd) <= limits.velocity * (1 + RTOL))
-    assert np.all(np.abs(qdd) <= limits.acceleration * (1 + RTOL))
-    assert np.all(np.abs(np.diff(q, axis=0)) <= limits.velocity * dt_s * (1 + RTOL) + 1e-12)
-    assert np.all(np.abs(np.diff(qd, axis=0)) <= limits.acceleration * dt_s * (1 + RTOL) + 1e-12)
-    assert np.all(np.abs(np.diff(qdd, axis=0)) <= limits.jerk * dt_s * (1 + RTOL) + 1e-12)
-
-
 def assert_fault_handled(
     result: LoopResult, sent: list[JointCommand], controller: Controller, error: type[BaseException], reason: str
 ) -> None:
@@ -108,22 +90,13 @@ def assert_fault_handled(
     assert result.health is not None and result.health.stops == 1
     assert result.stats.cycles == len(sent) and result.last_command is sent[-1]
     assert float(np.max(np.abs(sent[FAULT_CYCLE].qd))) > 0.2  # moving when the fault was injected
-    assert_within_limits(sent, controller.limits, controller.dt_s)
+    assert_commands_within_limits(sent, controller.limits, controller.dt_s)
 
 
 # -- CiA 402 drives over CAN ------------------------------------------------------------------------------------
 
 
-class RecordingCANBackend(CANBackend):
-    """A CANBackend that keeps every command it accepted."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
-        self.sent: list[JointCommand] = []
-
-    def send(self, command: JointCommand) -> None:
-        super().send(command)
-        self.sent.append(command)
+RecordingCANBackend = recording(CANBackend)
 
 
 @pytest.fixture

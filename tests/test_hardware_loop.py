@@ -37,15 +37,14 @@ from ippo_ctrl.hardware import (
     SimulatedClock,
 )
 from ippo_ctrl.robot.collision import CollisionModel
-from ippo_ctrl.robot.model import JointLimits
 from ippo_ctrl.scene import START_Q
+from tests.hil_helpers import assert_commands_within_limits
 
 POLICY = "ur5e_reach_obstacles"
 #: Slides along an obstacle at the 20 mm clearance, the filter active (as in test_closed_loop).
 SEED = 1001
 #: The cycle at which faults strike: 0.3 s into the reach, the arm moving at ~0.6 rad/s.
 FAULT_CYCLE = 150
-RTOL = 1e-6
 #: A realistic mock: 4 ms tracking lag, a cycle of latency each way, noise, 2 % dropped packets.
 REALISTIC = MockConfig(
     time_constant_s=0.004,
@@ -77,21 +76,6 @@ def make_loop(
     return ControlLoop(controller, backend, rate_hz=500, config=LoopConfig(**config), clock=clock or SimulatedClock())
 
 
-def assert_within_limits(commands: list[JointCommand], limits: JointLimits, dt_s: float) -> None:
-    """Every command within the position range, the velocity and acceleration limits, and no jump between
-    consecutive ones beyond what the limits allow in one cycle."""
-    assert commands, "no command was sent"
-    q = np.array([c.q for c in commands])
-    qd = np.array([c.qd for c in commands])
-    qdd = np.array([c.qdd for c in commands])
-    assert np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.all(np.isfinite(qdd))
-    assert np.all(q >= limits.lower) and np.all(q <= limits.upper)
-    assert np.all(np.abs(qd) <= limits.velocity * (1 + RTOL))
-    assert np.all(np.abs(qdd) <= limits.acceleration * (1 + RTOL))
-    assert np.all(np.abs(np.diff(q, axis=0)) <= limits.velocity * dt_s * (1 + RTOL) + 1e-12)
-    assert np.all(np.abs(np.diff(qd, axis=0)) <= limits.acceleration * dt_s * (1 + RTOL) + 1e-12)
-
-
 def assert_stopped_safely(
     result: LoopResult, backend: MockBackend, controller: Controller, outcome: str, reason: str
 ) -> None:
@@ -99,7 +83,7 @@ def assert_stopped_safely(
     assert not result.ok
     assert reason in result.reason, result.reason
     assert backend.health().stops >= 1  # the arm was commanded to stop
-    assert_within_limits(backend.sent, controller.limits, controller.dt_s)
+    assert_commands_within_limits(backend.sent, controller.limits, controller.dt_s)
     assert result.stats.cycles == len(backend.sent)
     assert backend.settle()  # and it comes to rest
     assert not np.any(backend.arm.qd)
@@ -131,7 +115,7 @@ def test_mock_closed_loop_reaches_target_around_obstacles(controller: Controller
     error = float(np.linalg.norm(controller.robot.tcp_position(backend.arm.q) - scene.target))
     assert error < 2e-3
     assert min(clearance) > 0.019  # no contact: the measured arm keeps the 20 mm obstacle clearance (less lag)
-    assert_within_limits(backend.sent, controller.limits, controller.dt_s)
+    assert_commands_within_limits(backend.sent, controller.limits, controller.dt_s)
     assert result.stop_sent and result.health is not None and result.health.stops == 1  # a normal end stops too
     if config.drop_probability:
         assert 0 < result.stats.stale_states < 100 and result.stats.max_stale_in_row < 5
