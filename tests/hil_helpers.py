@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import random
 import socket
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
 import numpy as np
@@ -74,3 +75,12 @@ def recording(backend_class: type[B]) -> type[B]:
 
     Recording.__name__ = Recording.__qualname__ = f"Recording{backend_class.__name__}"
     return Recording
+
+
+def wait_for(predicate: Callable[[], bool], timeout_s: float = 3.0, what: str = "condition") -> None:
+    """Poll ``predicate`` every 0.5 ms until it holds; an AssertionError after ``timeout_s`` [s]."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.0005)

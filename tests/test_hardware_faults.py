@@ -46,7 +46,7 @@ from ippo_ctrl.hardware import (
     URRTDEBackend,
 )
 from ippo_ctrl.scene import START_Q
-from tests.hil_helpers import assert_commands_within_limits, free_loopback_host, recording
+from tests.hil_helpers import assert_commands_within_limits, free_loopback_host, recording, wait_for
 
 POLICY = "ur5e_reach_obstacles"
 #: Slides along an obstacle at the 20 mm clearance (as in test_hardware_loop).
@@ -69,14 +69,6 @@ def scene(controller: Controller):
     controller.set_target(scene.target)
     controller.set_obstacles(scene.obstacles)
     return scene
-
-
-def wait_for(predicate: Callable[[], bool], timeout_s: float = 3.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.0005)
 
 
 def assert_fault_handled(

@@ -58,7 +58,7 @@ from ippo_ctrl.hardware import (
 )
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.scene import START_Q
-from tests.hil_helpers import UR_RTDE_PORTS, assert_commands_within_limits, free_loopback_host, recording
+from tests.hil_helpers import UR_RTDE_PORTS, assert_commands_within_limits, free_loopback_host, recording, wait_for
 
 rtde_control = pytest.importorskip("rtde_control", reason="ur-rtde is not installed (pip install ur-rtde)")
 rtde_receive = pytest.importorskip("rtde_receive", reason="ur-rtde is not installed (pip install ur-rtde)")
@@ -99,15 +99,6 @@ def sim() -> Iterator[URSimProcess]:
     with URSimProcess(host=free_loopback_host(*UR_RTDE_PORTS), q0=tuple(START_Q)) as simulator:
         yield simulator
         simulator.stall(False)  # let the interfaces still open disconnect at once
-
-
-def wait_for(predicate: Callable[[], bool], timeout_s: float = 3.0, what: str = "condition") -> None:
-    """Poll ``predicate`` every ms until it holds; an AssertionError after ``timeout_s`` [s]."""
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.001)
 
 
 def sim_delay(sim: URSimProcess) -> str:
