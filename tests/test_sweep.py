@@ -15,7 +15,7 @@ import pytest
 
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.experiments.grid import load_grid
-from ippo_ctrl.experiments.report import comparison_markdown, mean_ci, summarize, verdict
+from ippo_ctrl.experiments.report import binomial_half_width, comparison_markdown, mean_ci, summarize, verdict
 
 TINY = """
 out = "out"
@@ -78,6 +78,7 @@ def test_confidence_interval_and_verdicts() -> None:
     assert verdict((70.0, 2.0), (80.0, 3.0)) == "IPPO worse"
     assert verdict((80.0, 6.0), (75.0, 3.0)) == "within spread"
     assert verdict((80.0, math.nan), (75.0, 3.0)) == "n/a"
+    assert binomial_half_width(0.5, 100) == pytest.approx(9.8) and binomial_half_width(0.0, 100) == 0.0
 
 
 def _fake_run(method: str, seed: int, success: list[float]) -> dict:
@@ -105,6 +106,9 @@ def test_summary_and_table_from_hand_made_runs() -> None:
     assert ppo["seeds"] == [0, 1, 2]
     assert ppo["thresholds"][0]["success_per_seed"] == pytest.approx([0.0, 10.0, 20.0])
     assert ppo["thresholds"][0]["success_percent"] == pytest.approx(10.0)
+    # seeds that score alike: the interval is the pooled binomial one (300 episodes at 95 %), not zero
+    ippo = next(e for e in summary if e["method"] == "ippo")
+    assert ippo["thresholds"][1]["success_ci95"] == pytest.approx(100 * 1.96 * math.sqrt(0.95 * 0.05 / 300))
     assert ppo["final_error_mm"]["mean"] == pytest.approx(6.0)
     table = comparison_markdown({"grid": "g.toml", "finished": 6, "cells": 6, "missing": [], "summary": summary})
     row = next(line for line in table.splitlines() if line.startswith("| PPO |"))

@@ -2,7 +2,9 @@
 
 Statistics are over seeds: each seed's run gives one success rate per threshold (from ``eval_episodes``
 targets); the table reports the mean over seeds and a 95 % confidence interval from Student's t with
-``n - 1`` degrees of freedom (n the number of seeds; with 3 seeds the half-width is 2.48 standard deviations).
+``n - 1`` degrees of freedom (n the number of seeds; with 3 seeds the half-width is 2.48 standard deviations),
+never narrower than the binomial interval of all the episodes pooled (seeds that happen to score alike
+would otherwise give a zero-width interval).
 "IPPO beats X at tau" is claimed only where the two intervals do not overlap; otherwise the table says the
 difference is within the seed-to-seed spread.
 """
@@ -46,6 +48,14 @@ def mean_ci(values: list[float], level: float = 0.95) -> tuple[float, float]:
     return float(x.mean()), half
 
 
+def binomial_half_width(rate: float, episodes: int, z: float = 1.96) -> float:
+    """The 95 % normal-approximation half-width [percentage points] of a success rate from ``episodes`` trials:
+    a floor under the seed-to-seed interval, which is 0 when a few seeds happen to score alike."""
+    if episodes < 1 or math.isnan(rate):
+        return math.nan
+    return 100.0 * z * math.sqrt(max(rate * (1.0 - rate), 0.0) / episodes)
+
+
 def _stat(values: list[float]) -> dict[str, float]:
     mean, ci = mean_ci(values)
     return {"mean": mean, "ci95": ci}
@@ -64,6 +74,8 @@ def summarize(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
             success = [100.0 * m["eval"]["thresholds"][k]["success_rate"] for m in members]
             steps = [m["eval"]["thresholds"][k]["mean_steps_to_reach"] for m in members]
             s_mean, s_ci = mean_ci(success)
+            episodes = sum(m["eval"]["episodes"] for m in members)
+            s_ci = max(s_ci, binomial_half_width(s_mean / 100.0, episodes)) if not math.isnan(s_ci) else s_ci
             st_mean, st_ci = mean_ci(steps)
             thresholds.append(
                 {
