@@ -48,7 +48,7 @@ import numpy as np
 import pinocchio as pin
 
 from ippo_ctrl import _validate
-from ippo_ctrl.controller import Controller, RobotState
+from ippo_ctrl.controller import Controller, JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.scene import START_Q, Scene, SceneSampler
@@ -204,6 +204,75 @@ class Trace:
     latency_s: np.ndarray
     status: np.ndarray
     obstacle_centers: np.ndarray
+
+
+class TraceRecorder:
+    """Fills a :class:`Trace` one control cycle at a time (what every simulated closed loop logs).
+
+    The simulator-specific columns (``sim_obstacle_clearance_m``, ``sim_table_clearance_m``, ``contact``) start
+    as "not measured" (``inf``, ``False``); a loop whose simulator measures them writes their rows directly.
+
+    Args:
+        cycles: Rows of the trace.
+        nq: Joints.
+        target: The TCP target [m], (3,): the error is measured against it.
+        n_obstacles: Obstacles whose centres are logged every cycle.
+    """
+
+    def __init__(self, cycles: int, nq: int, target: np.ndarray, n_obstacles: int) -> None:
+        n = cycles
+        self.target = np.asarray(target, dtype=float)
+        self.q, self.qd, self.q_cmd = np.zeros((n, nq)), np.zeros((n, nq)), np.zeros((n, nq))
+        self.tcp_m, self.error_m, self.clearance_m = np.zeros((n, 3)), np.zeros(n), np.zeros(n)
+        self.sim_obstacle_clearance_m, self.sim_table_clearance_m = np.full(n, math.inf), np.full(n, math.inf)
+        self.contact = np.zeros(n, dtype=bool)
+        self.tracking_gap_rad, self.latency_s = np.zeros(n), np.zeros(n)
+        self.obstacle_centers = np.zeros((n, n_obstacles, 3))
+        self.status: list[str] = []
+        #: The first non-empty ``diagnostics.reason`` of a command ('' while there is none).
+        self.stop_reason = ""
+
+    def record(
+        self,
+        k: int,
+        q: np.ndarray,
+        qd: np.ndarray,
+        command: JointCommand,
+        tcp_m: np.ndarray,
+        latency_s: float,
+        obstacles: Sequence[Sphere],
+    ) -> None:
+        """Row ``k``: the measured state after cycle ``k``, its command, the TCP [m] at ``q`` and the step time."""
+        self.q[k], self.qd[k], self.q_cmd[k], self.tcp_m[k] = q, qd, command.q, tcp_m
+        self.error_m[k] = float(np.linalg.norm(tcp_m - self.target))
+        self.clearance_m[k] = command.diagnostics.min_clearance_m
+        self.tracking_gap_rad[k] = float(np.max(np.abs(q - command.q)))
+        self.latency_s[k] = latency_s
+        for i, obstacle in enumerate(obstacles):
+            self.obstacle_centers[k, i] = obstacle.center
+        self.status.append(command.status)
+        if command.diagnostics.reason and not self.stop_reason:
+            self.stop_reason = command.diagnostics.reason
+
+    def trace(self, dt_s: float) -> Trace:
+        """The recorded :class:`Trace` (cycle ``k`` ends at ``(k + 1) dt_s``)."""
+        n = self.error_m.size
+        return Trace(
+            t_s=dt_s * np.arange(1, n + 1),
+            q=self.q,
+            qd=self.qd,
+            q_cmd=self.q_cmd,
+            tcp_m=self.tcp_m,
+            error_m=self.error_m,
+            clearance_m=self.clearance_m,
+            sim_obstacle_clearance_m=self.sim_obstacle_clearance_m,
+            sim_table_clearance_m=self.sim_table_clearance_m,
+            contact=self.contact,
+            tracking_gap_rad=self.tracking_gap_rad,
+            latency_s=self.latency_s,
+            status=np.array(self.status),
+            obstacle_centers=self.obstacle_centers,
+        )
 
 
 def first_success(error_m: np.ndarray, contact: np.ndarray, threshold_m: float) -> int | None:
@@ -466,14 +535,8 @@ class ClosedLoop(SimLoop):
         sim.reset_joints(q0)
         start_contact = sim.detect_contacts().any
 
-        q_log, qd_log, cmd_log = np.zeros((n, nq)), np.zeros((n, nq)), np.zeros((n, nq))
-        tcp, error = np.zeros((n, 3)), np.zeros(n)
-        clearance, sim_obs, sim_table = np.zeros(n), np.zeros(n), np.zeros(n)
-        contact, gap, latency = np.zeros(n, dtype=bool), np.zeros(n), np.zeros(n)
-        centers = np.zeros((n, n_obs, 3))
-        status: list[str] = []
+        log = TraceRecorder(n, nq, scene.target, n_obs)
         frames: list[np.ndarray] = []
-        stop_reason = ""
         feedforward, reach = cfg.velocity_feedforward, cfg.clearance_range_m
         look_at = (0.5 * scene.target + np.array([0.0, 0.0, 0.15])).tolist()
         view = {"target": look_at, "distance": 1.6, "yaw_deg": 45.0, "pitch_deg": -30.0, **(camera or {})}
@@ -486,51 +549,26 @@ class ClosedLoop(SimLoop):
                 sim.set_obstacles(obstacles)
             started = time.perf_counter()
             cmd = ctrl.step(RobotState(q, qd, k * dt))
-            latency[k] = time.perf_counter() - started
+            latency = time.perf_counter() - started
             sim.set_joint_targets(cmd.q, cmd.qd if feedforward else None)
             sim.step()
             q, qd = sim.joint_states()
-            q_log[k], qd_log[k], cmd_log[k] = q, qd, cmd.q
-            tcp[k] = self._tcp(q)
-            error[k] = float(np.linalg.norm(tcp[k] - scene.target))
-            clearance[k] = cmd.diagnostics.min_clearance_m
+            log.record(k, q, qd, cmd, self._tcp(q), latency, obstacles)
             distances = sim.clearances(reach)
-            sim_obs[k], sim_table[k] = distances.obstacle, distances.table
-            contact[k] = sim.contacts().any
-            gap[k] = float(np.max(np.abs(q - cmd.q)))
-            status.append(cmd.status)
-            for i, obs in enumerate(obstacles):
-                centers[k, i] = obs.center
-            if cmd.diagnostics.reason and not stop_reason:
-                stop_reason = cmd.diagnostics.reason
+            log.sim_obstacle_clearance_m[k], log.sim_table_clearance_m[k] = distances.obstacle, distances.table
+            log.contact[k] = sim.contacts().any
             if frames_every > 0 and k % frames_every == 0:
                 frames.append(sim.render(*frame_size, **view))
         if start_contact:
-            contact[0] = True
-        trace = Trace(
-            t_s=dt * np.arange(1, n + 1),
-            q=q_log,
-            qd=qd_log,
-            q_cmd=cmd_log,
-            tcp_m=tcp,
-            error_m=error,
-            clearance_m=clearance,
-            sim_obstacle_clearance_m=sim_obs,
-            sim_table_clearance_m=sim_table,
-            contact=contact,
-            tracking_gap_rad=gap,
-            latency_s=latency,
-            status=np.array(status),
-            obstacle_centers=centers,
-        )
+            log.contact[0] = True
         result = summarize(
-            trace,
+            log.trace(dt),
             cfg.thresholds_mm,
             ctrl.config.tracking_tolerance_rad,
             seed=seed,
             mode=ctrl.config.mode,
             moving=motion is not None,
-            stop_reason=stop_reason,
+            stop_reason=log.stop_reason,
             wall_s=time.perf_counter() - wall,
         )
         return dataclasses.replace(result, frames=tuple(frames)) if frames else result

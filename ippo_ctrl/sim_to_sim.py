@@ -20,13 +20,12 @@ Only :mod:`ippo_ctrl.sim` imports mujoco; this module uses it through :class:`~i
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections.abc import Sequence
 
 import numpy as np
 
-from ippo_ctrl.closed_loop import ClosedLoopConfig, EpisodeResult, SimLoop, Trace, summarize
+from ippo_ctrl.closed_loop import ClosedLoopConfig, EpisodeResult, SimLoop, TraceRecorder, summarize
 from ippo_ctrl.controller import Controller, RobotState
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.scene import START_Q, Scene
@@ -67,54 +66,23 @@ class MuJoCoClosedLoop(SimLoop):
         ctrl.set_obstacles(scene.obstacles)
         sim.reset_joints(q0)
 
-        q_log, qd_log, cmd_log = np.zeros((n, nq)), np.zeros((n, nq)), np.zeros((n, nq))
-        tcp, error, clearance = np.zeros((n, 3)), np.zeros(n), np.zeros(n)
-        gap, latency = np.zeros(n), np.zeros(n)
-        status: list[str] = []
-        stop_reason = ""
+        log = TraceRecorder(n, nq, scene.target, len(scene.obstacles))
         wall = time.perf_counter()
         q, qd = sim.joint_states()
         for k in range(n):
             started = time.perf_counter()
             cmd = ctrl.step(RobotState(q, qd, k * dt))
-            latency[k] = time.perf_counter() - started
+            latency = time.perf_counter() - started
             sim.set_joint_targets(cmd.q, cmd.qd)
             sim.step()
             q, qd = sim.joint_states()
-            q_log[k], qd_log[k], cmd_log[k] = q, qd, cmd.q
-            tcp[k] = sim.tcp_position(q)
-            error[k] = float(np.linalg.norm(tcp[k] - scene.target))
-            clearance[k] = cmd.diagnostics.min_clearance_m
-            gap[k] = float(np.max(np.abs(q - cmd.q)))
-            status.append(cmd.status)
-            if cmd.diagnostics.reason and not stop_reason:
-                stop_reason = cmd.diagnostics.reason
-        centers = np.broadcast_to(
-            np.array([o.center for o in scene.obstacles]).reshape(1, len(scene.obstacles), 3),
-            (n, len(scene.obstacles), 3),
-        ).copy()
-        trace = Trace(
-            t_s=dt * np.arange(1, n + 1),
-            q=q_log,
-            qd=qd_log,
-            q_cmd=cmd_log,
-            tcp_m=tcp,
-            error_m=error,
-            clearance_m=clearance,
-            sim_obstacle_clearance_m=np.full(n, math.inf),
-            sim_table_clearance_m=np.full(n, math.inf),
-            contact=np.zeros(n, dtype=bool),
-            tracking_gap_rad=gap,
-            latency_s=latency,
-            status=np.array(status),
-            obstacle_centers=centers,
-        )
+            log.record(k, q, qd, cmd, sim.tcp_position(q), latency, scene.obstacles)
         return summarize(
-            trace,
+            log.trace(dt),
             cfg.thresholds_mm,
             ctrl.config.tracking_tolerance_rad,
             seed=seed,
             mode=ctrl.config.mode,
-            stop_reason=stop_reason,
+            stop_reason=log.stop_reason,
             wall_s=time.perf_counter() - wall,
         )

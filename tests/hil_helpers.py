@@ -11,14 +11,40 @@ from typing import Any, TypeVar
 import numpy as np
 import pytest
 
-from ippo_ctrl.controller import JointCommand
+from ippo_ctrl.closed_loop import scene_for_seed
+from ippo_ctrl.controller import Controller, ControllerConfig, JointCommand
 from ippo_ctrl.hardware import Backend
 from ippo_ctrl.robot.model import JointLimits
+from ippo_ctrl.scene import Scene
 
 B = TypeVar("B", bound=Backend)
 
+#: The pretrained policy behind the closed-loop hardware tests (hybrid mode).
+LOOP_POLICY = "ur5e_reach_obstacles"
+#: The closed-loop hardware tests' scene: the arm slides along an obstacle at the 20 mm clearance, the filter
+#: active (as in test_closed_loop).
+LOOP_SEED = 1001
+#: The cycle at which the fault tests strike: 0.3 s into the reach, the arm moving at ~0.6 rad/s.
+FAULT_CYCLE = 150
+
 #: The ports ur-rtde 1.6.5 dials, fixed: RTDE, dashboard, script upload (the control interface needs all three).
 UR_RTDE_PORTS = (30004, 29999, 30003)
+
+
+def hybrid_controller() -> Controller:
+    """The hybrid controller on :data:`LOOP_POLICY`, warmed up: its first warm-up (~0.3 s of compiling and
+    loading kernels) would otherwise compete for the cores with a simulator that must keep 500 Hz."""
+    controller = Controller.from_pretrained(LOOP_POLICY, config=ControllerConfig(mode="hybrid"))
+    controller.warm_up()
+    return controller
+
+
+def scene_on(controller: Controller, seed: int = LOOP_SEED) -> Scene:
+    """The seeded closed-loop scene ``seed``, its target and obstacles set on ``controller``."""
+    scene = scene_for_seed(seed, controller.robot)
+    controller.set_target(scene.target)
+    controller.set_obstacles(scene.obstacles)
+    return scene
 
 
 def free_loopback_host(*ports: int) -> str:
@@ -77,10 +103,17 @@ def recording(backend_class: type[B]) -> type[B]:
     return Recording
 
 
-def wait_for(predicate: Callable[[], bool], timeout_s: float = 3.0, what: str = "condition") -> None:
-    """Poll ``predicate`` every 0.5 ms until it holds; an AssertionError after ``timeout_s`` [s]."""
+def wait_for(
+    predicate: Callable[[], bool],
+    timeout_s: float = 3.0,
+    what: str = "condition",
+    details: Callable[[], object] | None = None,
+) -> None:
+    """Poll ``predicate`` every 0.5 ms until it holds; an AssertionError after ``timeout_s`` [s], with what
+    ``details()`` returns at that moment when given."""
     deadline = time.monotonic() + timeout_s
     while not predicate():
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+            extra = "" if details is None else f" ({details()})"
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}{extra}")
         time.sleep(0.0005)

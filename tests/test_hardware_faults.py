@@ -31,8 +31,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from ippo_ctrl.closed_loop import scene_for_seed
-from ippo_ctrl.controller import Controller, ControllerConfig, JointCommand
+from ippo_ctrl.controller import Controller, JointCommand
 from ippo_ctrl.hardware import (
     BackendError,
     CANBackend,
@@ -45,14 +44,17 @@ from ippo_ctrl.hardware import (
     SimulatedClock,
     URRTDEBackend,
 )
-from ippo_ctrl.scene import START_Q
-from tests.hil_helpers import assert_commands_within_limits, free_loopback_host, recording, wait_for
+from ippo_ctrl.scene import START_Q, Scene
+from tests.hil_helpers import (
+    FAULT_CYCLE,
+    assert_commands_within_limits,
+    free_loopback_host,
+    hybrid_controller,
+    recording,
+    scene_on,
+    wait_for,
+)
 
-POLICY = "ur5e_reach_obstacles"
-#: Slides along an obstacle at the 20 mm clearance (as in test_hardware_loop).
-SEED = 1001
-#: The cycle after which faults are injected: 0.3 s into the reach, the arm moving at ~0.6 rad/s.
-FAULT_CYCLE = 150
 NODES = (1, 2, 3, 4, 5, 6)
 #: Stop bits of UR's safety_status_bits (protective stop 2, emergency stops 5-7).
 UR_STOP_BITS = (1 << 2) | (1 << 5) | (1 << 6) | (1 << 7)
@@ -60,15 +62,12 @@ UR_STOP_BITS = (1 << 2) | (1 << 5) | (1 << 6) | (1 << 7)
 
 @pytest.fixture(scope="module")
 def controller() -> Controller:
-    return Controller.from_pretrained(POLICY, config=ControllerConfig(mode="hybrid"))
+    return hybrid_controller()
 
 
 @pytest.fixture
-def scene(controller: Controller):
-    scene = scene_for_seed(SEED, controller.robot)
-    controller.set_target(scene.target)
-    controller.set_obstacles(scene.obstacles)
-    return scene
+def scene(controller: Controller) -> Scene:
+    return scene_on(controller)
 
 
 def assert_fault_handled(

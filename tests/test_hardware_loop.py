@@ -15,7 +15,6 @@ import math
 import numpy as np
 import pytest
 
-from ippo_ctrl.closed_loop import scene_for_seed
 from ippo_ctrl.controller import Controller, ControllerConfig, JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError, IppoCtrlError
 from ippo_ctrl.hardware import (
@@ -37,14 +36,9 @@ from ippo_ctrl.hardware import (
     SimulatedClock,
 )
 from ippo_ctrl.robot.collision import CollisionModel
-from ippo_ctrl.scene import START_Q
-from tests.hil_helpers import assert_commands_within_limits
+from ippo_ctrl.scene import START_Q, Scene
+from tests.hil_helpers import FAULT_CYCLE, assert_commands_within_limits, hybrid_controller, scene_on
 
-POLICY = "ur5e_reach_obstacles"
-#: Slides along an obstacle at the 20 mm clearance, the filter active (as in test_closed_loop).
-SEED = 1001
-#: The cycle at which faults strike: 0.3 s into the reach, the arm moving at ~0.6 rad/s.
-FAULT_CYCLE = 150
 #: A realistic mock: 4 ms tracking lag, a cycle of latency each way, noise, 2 % dropped packets.
 REALISTIC = MockConfig(
     time_constant_s=0.004,
@@ -59,15 +53,12 @@ REALISTIC = MockConfig(
 
 @pytest.fixture(scope="module")
 def controller() -> Controller:
-    return Controller.from_pretrained(POLICY, config=ControllerConfig(mode="hybrid"))
+    return hybrid_controller()
 
 
 @pytest.fixture
-def scene(controller: Controller):
-    scene = scene_for_seed(SEED, controller.robot)
-    controller.set_target(scene.target)
-    controller.set_obstacles(scene.obstacles)
-    return scene
+def scene(controller: Controller) -> Scene:
+    return scene_on(controller)
 
 
 def make_loop(

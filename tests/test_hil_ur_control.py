@@ -40,8 +40,7 @@ from hil.ur_sim import (
     URSimProcess,
     servo_time_constant,
 )
-from ippo_ctrl.closed_loop import scene_for_seed
-from ippo_ctrl.controller import Controller, ControllerConfig
+from ippo_ctrl.controller import Controller
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.hardware import (
     BackendError,
@@ -57,17 +56,21 @@ from ippo_ctrl.hardware import (
     brake_step,
 )
 from ippo_ctrl.robot.collision import CollisionModel
-from ippo_ctrl.scene import START_Q
-from tests.hil_helpers import UR_RTDE_PORTS, assert_commands_within_limits, free_loopback_host, recording, wait_for
+from ippo_ctrl.scene import START_Q, Scene
+from tests.hil_helpers import (
+    FAULT_CYCLE,
+    UR_RTDE_PORTS,
+    assert_commands_within_limits,
+    free_loopback_host,
+    hybrid_controller,
+    recording,
+    scene_on,
+    wait_for,
+)
 
 rtde_control = pytest.importorskip("rtde_control", reason="ur-rtde is not installed (pip install ur-rtde)")
 rtde_receive = pytest.importorskip("rtde_receive", reason="ur-rtde is not installed (pip install ur-rtde)")
 
-POLICY = "ur5e_reach_obstacles"
-#: Slides along an obstacle at the 20 mm clearance (as in test_hardware_loop).
-SEED = 1001
-#: The cycle at which faults are injected: 0.3 s into the reach, the arm moving at ~0.6 rad/s.
-FAULT_CYCLE = 150
 #: Loop settings for real time on a loaded machine (see the module docs).
 LOOP = LoopConfig(max_missed_in_row=50, max_stale_cycles=50)
 #: A joint-space ramp [rad/s] streamed with servoJ in the interface tests.
@@ -78,19 +81,12 @@ SERVO = (0.002, 0.1, 300.0)
 
 @pytest.fixture(scope="module")
 def controller() -> Controller:
-    """The hybrid controller, warmed up before any simulator starts: its first warm-up (~0.3 s of compiling
-    and loading kernels) would otherwise compete for the cores with a simulator that must keep 500 Hz."""
-    controller = Controller.from_pretrained(POLICY, config=ControllerConfig(mode="hybrid"))
-    controller.warm_up()
-    return controller
+    return hybrid_controller()
 
 
 @pytest.fixture
-def scene(controller: Controller):
-    scene = scene_for_seed(SEED, controller.robot)
-    controller.set_target(scene.target)
-    controller.set_obstacles(scene.obstacles)
-    return scene
+def scene(controller: Controller) -> Scene:
+    return scene_on(controller)
 
 
 @pytest.fixture
@@ -183,7 +179,10 @@ def test_control_interface_uploads_its_script_and_servoj_moves_the_arm(sim: URSi
         assert receive.getRobotStatus() == 1
         assert control.servoJ(target.tolist(), 0.5, 0.5, *SERVO) is False
         assert control.reuploadScript() is True
-        wait_for(control.isProgramRunning, what="the re-uploaded script to run")
+        # The simulator's side first, then what ur-rtde reads back over RTDE (two steps, so a failure says which).
+        status = sim.program_status
+        wait_for(sim.program_running, 10.0, "the simulator to run the re-uploaded script", details=status)
+        wait_for(control.isProgramRunning, 10.0, "ur-rtde to see the re-uploaded script run", details=status)
         assert sim.scripts_received() == 2
     finally:
         control.disconnect()
