@@ -10,11 +10,14 @@ One cycle of :meth:`Controller.step`, in order:
    the joint target exactly as ``ippo_ctrl.envs.reach`` maps it (``"delta"``: ``q + max_delta_rad a``;
    ``"absolute"``: ``a`` approached at the speed limit; clipped to the joint range).
 3. **Smoothing**: one Ruckig cycle toward that target (:class:`~ippo_ctrl.smoothing.Smoother`), jerk-limited.
-   In ``"hybrid"`` mode, within ``hybrid_radius_m`` of the target (with hysteresis), a model-based task term
-   leads instead: the damped-least-squares joint velocity for the TCP velocity ``k (p_t - p_e)``, reached
-   through Ruckig's velocity interface (so it is jerk-limited before the filter sees it).
+   In ``"hybrid"`` mode, within ``hybrid_radius_m`` of the target (with hysteresis), and for the rest of the
+   reach once the policy has stalled (the TCP no ``stall_progress_m`` closer in ``stall_s``), a model-based
+   task term leads instead: the damped-least-squares joint velocity for the TCP velocity ``k (p_t - p_e)``,
+   reached through Ruckig's velocity interface (so it is jerk-limited before the filter sees it).
 4. **Safety filter**: the smoothed velocity is the QP's reference (:class:`~ippo_ctrl.safety.SafetyFilter`);
-   unchanged when it is already safe, else the closest safe velocity.
+   unchanged when it is already safe, else the closest safe velocity. When the task term leads and its
+   velocity is not safe, the task itself joins the QP's objective (``task_weight``), so that the joints the
+   TCP position leaves free can carry the TCP around the constraint that blocks the direct way.
 5. **Final guard**: the outgoing command is checked against every limit (position, velocity, acceleration,
    jerk from the previous command) and every clearance; a failure brakes.
 
@@ -40,7 +43,7 @@ from ippo_ctrl.features import BASE_NAMES, Features
 from ippo_ctrl.rl.policy import Policy
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import JointLimits, RobotModel
-from ippo_ctrl.safety import MotionState, SafetyConfig, SafetyFilter
+from ippo_ctrl.safety import MotionState, SafetyConfig, SafetyFilter, TaskTerm
 from ippo_ctrl.safety._kernels import advance, max_abs_diff, within_limits
 from ippo_ctrl.scene import START_Q
 from ippo_ctrl.shapes import Sphere
@@ -138,6 +141,14 @@ class ControllerConfig:
         task_gain_per_s: Desired TCP velocity ``v = k (p_t - p_e)`` [1/s] of the task term.
         task_speed_m_s: Cap on that velocity [m/s].
         task_damping: Damping ``lambda`` of the task term's least squares [m] (robust near singularities).
+        task_weight: Weight [(s/m)^2] of the task in the safety filter's objective when the task's own joint
+            velocity is blocked (against 1 [(s/rad)^2] on the distance to that velocity): high, so that the
+            filter trades the task's least-squares joint motion for any safe one that still moves the TCP
+            toward the target; 0: the plain projection of the task's joint velocity.
+        stall_s: Hybrid mode: when the TCP has not come ``stall_progress_m`` closer to the target for this
+            long [s], the policy has stalled (typically held by the safety filter in front of an obstacle)
+            and the task term leads for the rest of the reach, wherever the TCP is; ``None``: never.
+        stall_progress_m: The progress [m] that counts as not stalled.
         far_distance_m: The ``d_obs`` value given to the policy for obstacle slots left empty [m].
     """
 
@@ -153,6 +164,9 @@ class ControllerConfig:
     task_gain_per_s: float = 5.0
     task_speed_m_s: float = 0.1
     task_damping: float = 0.02
+    task_weight: float = 100.0
+    stall_s: float | None = 1.0
+    stall_progress_m: float = 0.005
     far_distance_m: float = 1.0
 
     def __post_init__(self) -> None:
@@ -166,6 +180,10 @@ class ControllerConfig:
         for name in ("tracking_tolerance_rad", "hybrid_radius_m", "task_gain_per_s", "task_speed_m_s"):
             _check_number(getattr(self, name), name)
         _check_number(self.task_damping, "task_damping")
+        _check_number(self.task_weight, "task_weight", open_low=False)
+        if self.stall_s is not None:
+            _check_number(self.stall_s, "stall_s")
+        _check_number(self.stall_progress_m, "stall_progress_m")
         _check_number(self.far_distance_m, "far_distance_m")
         if not isinstance(self.safety, SafetyConfig):
             raise ConfigurationError(f"ControllerConfig.safety must be a SafetyConfig. Got: {self.safety!r}")
@@ -269,7 +287,7 @@ class Controller:
         """Set the TCP target [m], shape (3,), in the base frame. Raises :class:`InvalidInputError` if malformed."""
         self._target = _validate.vector(xyz, 3, "target").copy()
         self._scene_issue = self._scene_problem()
-        self._task_leads = False
+        self._forget_progress()
 
     def set_obstacles(self, obstacles: Sequence[Sphere]) -> None:
         """Replace the obstacle spheres (centres [m], radii [m], velocities [m/s]); any time."""
@@ -310,7 +328,14 @@ class Controller:
         self._q_target: np.ndarray | None = None
         self._cycle = 0
         self._stop_reason = ""
-        self._task_leads = False  # hybrid mode: whether the task term has the lead
+        self._forget_progress()
+
+    def _forget_progress(self) -> None:
+        """Hybrid mode: a new reach (new target, or reset); the policy leads again."""
+        self._task_leads = False  # whether the task term has the lead
+        self._stalled = False  # whether the policy stalled on this reach (the task term then leads to the end)
+        self._best_error_m = math.inf  # the smallest TCP error so far, and the cycle that set it
+        self._best_cycle = 0
 
     def request_stop(self, reason: str) -> None:
         """Start a controlled stop from the next :meth:`step` (an operator, a watchdog, a loop that saw a fault).
@@ -390,18 +415,24 @@ class Controller:
                 return self._brake(cmd, ())
             self._q_target = self._joint_target(cmd.q, action)
         self._cycle += 1
-        smoothed = None
+        smoothed, task = None, None
         if cfg.mode == "hybrid" and self._target is not None:
             self.robot.forward(cmd.q)
             error = self._target - self.robot.tcp_position_now()
             distance = float(np.linalg.norm(error))
             radius = cfg.hybrid_radius_m * (HYBRID_EXIT_FACTOR if self._task_leads else 1.0)
-            self._task_leads = distance < radius
+            if distance < self._best_error_m - cfg.stall_progress_m:
+                self._best_error_m, self._best_cycle = distance, self._cycle
+            elif cfg.stall_s is not None and (self._cycle - self._best_cycle) * self.dt_s >= cfg.stall_s:
+                self._stalled = True
+            self._task_leads = self._stalled or distance < radius
             if self._task_leads:
-                smoothed = self.smoother.track(cmd, self._task_velocity(cmd.q, error))
+                task = self._task_term(cmd.q, error)
+                smoothed = self.smoother.track(cmd, self._task_velocity(task))
         if smoothed is None:
             smoothed = self.smoother.step(cmd, self._q_target)
-        result = self.safety_filter.filter(cmd, smoothed.qd)
+        fallback = task if task is not None and cfg.task_weight > 0 else None
+        result = self.safety_filter.filter(cmd, smoothed.qd, fallback_task=fallback)
         if result.intrusion:
             self._stop_reason = result.intrusion
             return self._brake(cmd, ())
@@ -422,18 +453,24 @@ class Controller:
         diag = Diagnostics(clearance, result.active, result.solve_time_s, "", queried)
         return JointCommand(out.q, out.qd, out.qdd, status, diag)
 
-    def _task_velocity(self, q: np.ndarray, error: np.ndarray) -> np.ndarray:
-        """The hybrid mode's joint velocity [rad/s]: damped least squares on the TCP Jacobian for the TCP
-        velocity ``v = k (p_t - p_e)`` [m/s] capped at ``task_speed_m_s``:
-        ``x = argmin |J x - v|^2 + lambda^2 |x|^2 = J^T (J J^T + lambda^2 I)^-1 v``."""
+    def _task_term(self, q: np.ndarray, error: np.ndarray) -> TaskTerm:
+        """The hybrid mode's task: the TCP velocity ``v = k (p_t - p_e)`` [m/s] capped at ``task_speed_m_s``,
+        with the TCP Jacobian at ``q`` and the weight ``task_weight``."""
         cfg = self.config
         v = cfg.task_gain_per_s * error
         speed = float(np.linalg.norm(v))
         if speed > cfg.task_speed_m_s:
             v *= cfg.task_speed_m_s / speed
-        jac = self.robot.frame_jacobian(q, self.robot.tcp_frame)[:3]
-        damping = cfg.task_damping**2 * np.eye(3)
-        return jac.T @ np.linalg.solve(jac @ jac.T + damping, v)
+        return TaskTerm(self.robot.frame_jacobian(q, self.robot.tcp_frame)[:3], v, cfg.task_weight)
+
+    def _task_velocity(self, task: TaskTerm) -> np.ndarray:
+        """The task's joint velocity [rad/s] by damped least squares:
+        ``x = argmin |J x - v|^2 + lambda^2 |x|^2 = J^T (J J^T + lambda^2 I)^-1 v``. When the safety filter
+        finds it blocked, the filter keeps the task instead (``fallback_task``), using the joints the TCP
+        position leaves free."""
+        jac = task.jacobian
+        damping = self.config.task_damping**2 * np.eye(3)
+        return jac.T @ np.linalg.solve(jac @ jac.T + damping, task.velocity)
 
     def _observation(self, q: np.ndarray) -> np.ndarray:
         obs = self.features(q, self._target)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import ippo_ctrl
+from ippo_ctrl.closed_loop import scene_for_seed
 from ippo_ctrl.controller import Controller, ControllerConfig, JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError, UnknownNameError
 from ippo_ctrl.rl.policy import Policy
@@ -211,6 +212,42 @@ def test_hybrid_mode_reaches_the_target_to_sub_millimetre(tmp_path: Path, offset
         q, qd = q + cmd.qd * 0.002, cmd.qd
     error = float(np.linalg.norm(ROBOT.tcp_position(q) - target))
     assert error < 1e-3, error
+
+
+def test_a_stalled_policy_hands_the_reach_to_the_task_term(tmp_path: Path) -> None:
+    """Hybrid mode: a policy that never moves the arm, 0.2 m from the target. With the stall detector off the
+    arm stays put; with it the task term leads after ``stall_s`` and finishes the reach."""
+    offset = np.array([0.12, 0.12, -0.1])
+    target, distance = TCP0 + offset, float(np.linalg.norm(offset))
+    errors = {}
+    for stall_s in (None, 0.5):
+        policy = ScriptedPolicy.make(tmp_path / f"p{stall_s}", observation_size=16)  # next_action: zeros
+        c = Controller(policy, config=ControllerConfig(mode="hybrid", stall_s=stall_s))
+        c.set_target(target)
+        cmds = run(c, 2500)
+        error = [float(np.linalg.norm(ROBOT.tcp_position(cmd.q) - target)) for cmd in cmds]
+        assert error[240] == pytest.approx(distance, abs=1e-9)  # nothing moves in the first 0.5 s
+        errors[stall_s] = error[-1]
+    assert errors[None] == pytest.approx(distance, abs=1e-9)
+    assert errors[0.5] < 1e-3, errors
+
+
+def test_a_blocked_task_keeps_the_task_with_the_free_joints() -> None:
+    """A closed-loop benchmark scene where the task term's own joint velocity runs into an obstacle 10 mm
+    short of the target: projected onto the safe set it stops there; with the task in the filter's objective
+    (``task_weight``) the joints the TCP position leaves free carry it around. Ideal robot, stall detector off."""
+    errors = {}
+    for weight in (0.0, 100.0):
+        c = Controller.from_pretrained(
+            "ur5e_reach_obstacles", config=ControllerConfig(mode="hybrid", stall_s=None, task_weight=weight)
+        )
+        scene = scene_for_seed(2147496163, c.robot)
+        c.set_target(scene.target)
+        c.set_obstacles(scene.obstacles)
+        cmds = run(c, 5000)
+        assert min(cmd.diagnostics.min_clearance_m for cmd in cmds) >= 0.02 - 1e-6
+        errors[weight] = float(np.linalg.norm(c.robot.tcp_position(cmds[-1].q) - scene.target))
+    assert errors[0.0] > 5e-3 and errors[100.0] < 1e-4, errors
 
 
 def test_warm_up_leaves_the_controller_as_it_was(tmp_path: Path) -> None:

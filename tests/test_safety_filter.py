@@ -226,3 +226,22 @@ def test_filter_with_a_task_term_keeps_the_stack_rows() -> None:
     res = f.filter(moving, moving.qd, task=task)  # the nominal QP is infeasible: the soft-lead retry runs
     assert "relaxed" in res.active
     assert res.status == "limited" or res.x is None
+
+
+def test_a_fallback_task_joins_the_objective_only_when_the_request_is_blocked() -> None:
+    robot = RobotModel.from_name("ur5e")
+    q = np.array(START_Q)
+    f = _filter([Sphere(robot.tcp_position(q) + np.array([0.0, 0.0, 0.4]), 0.03)])
+    J = robot.frame_jacobian(q, robot.tcp_frame)[:3]
+    task = TaskTerm(J, np.array([0.05, 0.0, 0.0]), 100.0)
+    safe = np.full(6, 1e-4)
+    res = f.filter(_state(q), safe, fallback_task=task)
+    assert res.status == "ok" and res.x is safe
+    blocked = np.array([10.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # over the speed limit
+    with_fallback = f.filter(_state(q), blocked, fallback_task=task)
+    plain = f.filter(_state(q), blocked)
+    with_task = f.filter(_state(q), blocked, task=task)
+    assert with_fallback.status == plain.status == with_task.status == "limited"
+    np.testing.assert_allclose(with_fallback.x, with_task.x, rtol=0, atol=1e-12)
+    # The task-weighted solution tracks the TCP velocity better than the plain projection does.
+    assert np.linalg.norm(J @ with_task.x - task.velocity) < np.linalg.norm(J @ plain.x - task.velocity)

@@ -524,13 +524,25 @@ class SafetyFilter:
         return FilterResult("limited", x, st.nearest, active, sol.solve_time_s, intrusion=st.intrusion)
 
     def filter(
-        self, state: MotionState, x_ref: np.ndarray, task: TaskTerm | None = None, weight_ref: float = 1.0
+        self,
+        state: MotionState,
+        x_ref: np.ndarray,
+        task: TaskTerm | None = None,
+        weight_ref: float = 1.0,
+        fallback_task: TaskTerm | None = None,
     ) -> FilterResult:
-        """The safe next velocity closest to ``x_ref`` [rad/s] (and to the task term, when given)."""
+        """The safe next velocity closest to ``x_ref`` [rad/s] (and to the task term, when given).
+
+        ``fallback_task`` joins the objective only when ``x_ref`` itself is not safe: an ``x_ref`` that is
+        safe still passes unchanged, and a blocked one is replaced by the safe velocity that best keeps the
+        task (the joints' redundancy can then move around a constraint the plain projection stops at).
+        """
         near = self.collision.near_set(state.q, self.config.influence_m, jacobians=True)
         st = self.stack(state, near=near)
         if task is None and st.admits(x_ref):
             return FilterResult("ok", x_ref, st.nearest, (), 0.0, intrusion=st.intrusion)
+        if task is None:
+            task = fallback_task
         sol = solve_qp(self.qp(st, x_ref, weight_ref, task), self.config.solver)
         extra: tuple[str, ...] = ()
         if sol.status == "infeasible" and st.near.size:
