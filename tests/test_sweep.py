@@ -114,6 +114,8 @@ def test_summary_and_table_from_hand_made_runs() -> None:
     row = next(line for line in table.splitlines() if line.startswith("| PPO |"))
     # IPPO 90/95/100 +- 0 against PPO 10 +- 24.8 / 50 +- 0 / 100 +- 0
     assert row.endswith("| IPPO better / IPPO better / within spread |")
+    assert "- at 10 mm IPPO beats PPO; is within the spread of none; is beaten by none." in table
+    assert "- at 50 mm IPPO beats none; is within the spread of PPO; is beaten by none." in table
 
 
 def test_sweep_help_lists_its_options() -> None:

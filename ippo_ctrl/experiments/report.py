@@ -301,9 +301,31 @@ def comparison_markdown(data: dict[str, Any]) -> str:
                     f"| {_pm(wall['mean'] / 60, wall['ci95'] / 60, 1)} | {verdicts} |"
                 )
             lines.append("")
+            if ippo is not None:
+                lines += [*standing_lines(entries, ippo), ""]
     figures = ("learning_curves", "success_vs_threshold", "steps_to_reach", "training_time")
     lines += ["## Figures", ""] + [f"![{name}]({name}.png)" for name in figures] + [""]
     return "\n".join(lines) + "\n"
+
+
+def standing_lines(entries: list[dict[str, Any]], ippo: dict[str, Any]) -> list[str]:
+    """Where IPPO stands at each table threshold, in words: the methods it beats, those within the spread of
+    the seeds, and those that beat it (the verdicts of :func:`verdict`)."""
+    lines = []
+    for t in TABLE_THRESHOLDS_MM:
+        groups: dict[str, list[str]] = {"IPPO better": [], "within spread": [], "IPPO worse": [], "n/a": []}
+        for e in entries:
+            if e is not ippo:
+                groups[verdict(success_at(ippo, t), success_at(e, t))].append(LABELS.get(e["method"], e["method"]))
+        parts = [
+            f"beats {', '.join(groups['IPPO better']) or 'none'}",
+            f"is within the spread of {', '.join(groups['within spread']) or 'none'}",
+            f"is beaten by {', '.join(groups['IPPO worse']) or 'none'}",
+        ]
+        if groups["n/a"]:
+            parts.append(f"cannot be compared with {', '.join(groups['n/a'])} (one seed)")
+        lines.append(f"- at {t:g} mm IPPO " + "; ".join(parts) + ".")
+    return lines
 
 
 def _setup_lines(data: dict[str, Any]) -> list[str]:
