@@ -284,10 +284,17 @@ class Controller:
         return None if self._target is None else self._target.copy()
 
     def set_target(self, xyz: object) -> None:
-        """Set the TCP target [m], shape (3,), in the base frame. Raises :class:`InvalidInputError` if malformed."""
-        self._target = _validate.vector(xyz, 3, "target").copy()
+        """Set the TCP target [m], shape (3,), in the base frame. Raises :class:`InvalidInputError` if malformed.
+
+        A target that moves by more than ``hybrid_radius_m`` starts a new reach (the policy leads again in
+        hybrid mode); a smaller move, such as a tracked target updated every cycle, continues the current one.
+        """
+        target = _validate.vector(xyz, 3, "target").copy()
+        jump = math.inf if self._target is None else float(np.linalg.norm(target - self._target))
+        self._target = target
         self._scene_issue = self._scene_problem()
-        self._forget_progress()
+        if jump > self.config.hybrid_radius_m:
+            self._forget_progress()
 
     def set_obstacles(self, obstacles: Sequence[Sphere]) -> None:
         """Replace the obstacle spheres (centres [m], radii [m], velocities [m/s]); any time."""

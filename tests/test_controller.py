@@ -232,6 +232,29 @@ def test_a_stalled_policy_hands_the_reach_to_the_task_term(tmp_path: Path) -> No
     assert errors[0.5] < 1e-3, errors
 
 
+def test_a_tracked_target_continues_the_reach_and_a_jump_starts_a_new_one(tmp_path: Path) -> None:
+    """After the stall hand-over, small target moves keep the task term in the lead; a jump of more than
+    ``hybrid_radius_m`` gives the lead back to the (here motionless) policy, so the arm comes to rest."""
+    policy = ScriptedPolicy.make(tmp_path / "p", observation_size=16)  # next_action: zeros
+    c = Controller(policy, config=ControllerConfig(mode="hybrid", stall_s=0.5))
+    target = TCP0 + np.array([0.2, 0.1, -0.1])
+    c.set_target(target)
+    q, qd = Q0.copy(), np.zeros(6)
+    speeds = []
+    for k in range(900):
+        if k >= 600:  # a target moving at 5 cm/s, updated every cycle
+            c.set_target(target + np.array([0.0, 0.0, 1e-4 * (k - 600)]))
+        cmd = c.step(RobotState(q, qd, k * 0.002))
+        q, qd = cmd.q, cmd.qd
+        speeds.append(float(np.max(np.abs(qd))))
+    assert max(speeds[:240]) == 0.0 and min(speeds[400:900]) > 0.01  # stalled, then the task term leads
+    c.set_target(target + np.array([-0.3, 0.0, 0.0]))  # a jump: a new reach, the policy leads
+    for k in range(900, 1100):  # 0.4 s, less than stall_s
+        cmd = c.step(RobotState(q, qd, k * 0.002))
+        q, qd = cmd.q, cmd.qd
+    assert float(np.max(np.abs(qd))) < 1e-9
+
+
 def test_a_blocked_task_keeps_the_task_with_the_free_joints() -> None:
     """A closed-loop benchmark scene where the task term's own joint velocity runs into an obstacle 10 mm
     short of the target: projected onto the safe set it stops there; with the task in the filter's objective
