@@ -180,17 +180,23 @@ def write_report(data: dict[str, Any], folder: Path) -> list[Path]:
         fig.suptitle(f"Learning curves, mean over seeds, band: min-max ({tag})", fontsize=10)
         written.append(_save(fig, folder / f"learning_curves{suffix}.png"))
         # success vs threshold (Fig. 6 b/e) and steps to reach (Fig. 11)
-        for name, key, ci, ylabel, fig_title in (
-            ("success_vs_threshold", "success_percent", "success_ci95", "success rate [%]", "Success vs threshold"),
-            ("steps_to_reach", "steps_to_reach", "steps_to_reach_ci95", "mean steps to reach", "Steps to reach"),
-        ):
+        # The bars are clipped to what the quantity can take (a t-interval over 3 seeds can pass 0 or 100 %).
+        for name, key, ci, ylabel, fig_title, (low, high) in (
+            ("success_vs_threshold", "success_percent", "success_ci95", "success rate [%]", "Success vs threshold",
+             (0.0, 100.0)),
+            ("steps_to_reach", "steps_to_reach", "steps_to_reach_ci95", "mean steps to reach", "Steps to reach",
+             (0.0, math.inf)),
+        ):  # fmt: skip
             fig, axes = plt.subplots(1, len(tasks), figsize=(6.5 * len(tasks), 4.5), squeeze=False)
             for ax, task in zip(axes[0], tasks, strict=True):
                 for entry in _ordered(summary, task, budget):
                     th = [r["threshold_mm"] for r in entry["thresholds"]]
                     y = [r[key] for r in entry["thresholds"]]
-                    err = [r[ci] for r in entry["thresholds"]]
-                    ax.errorbar(th, y, yerr=err, marker="o", ms=3, capsize=2, color=colors.get(entry["method"]),
+                    err = np.array([r[ci] for r in entry["thresholds"]], dtype=float)
+                    mean = np.array(y, dtype=float)
+                    below, above = mean - np.maximum(mean - err, low), np.minimum(mean + err, high) - mean
+                    ax.errorbar(th, y, yerr=np.vstack([below, above]), marker="o", ms=3, capsize=2,
+                                color=colors.get(entry["method"]),
                                 label=LABELS.get(entry["method"], entry["method"]))  # fmt: skip
                 ax.set(xlabel="threshold [mm]", ylabel=ylabel, title=titles[task])
                 ax.grid(alpha=0.3)
