@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 import ippo_ctrl
-from ippo_ctrl.closed_loop import scene_for_seed
 from ippo_ctrl.controller import Controller, ControllerConfig, JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError, UnknownNameError
 from ippo_ctrl.rl.policy import Policy
@@ -17,6 +16,7 @@ from ippo_ctrl.safety import MotionState, SafetyConfig
 from ippo_ctrl.scene import START_Q
 from ippo_ctrl.shapes import Sphere
 from ippo_ctrl.smoothing import Smoother
+from tests.hil_helpers import scene_on
 from tests.policy_helpers import ScriptedPolicy, random_policy
 
 Q0 = np.array(START_Q)
@@ -264,9 +264,7 @@ def test_a_blocked_task_keeps_the_task_with_the_free_joints() -> None:
         c = Controller.from_pretrained(
             "ur5e_reach_obstacles", config=ControllerConfig(mode="hybrid", stall_s=None, task_weight=weight)
         )
-        scene = scene_for_seed(2147496163, c.robot)
-        c.set_target(scene.target)
-        c.set_obstacles(scene.obstacles)
+        scene = scene_on(c, 2147496163)
         cmds = run(c, 5000)
         assert min(cmd.diagnostics.min_clearance_m for cmd in cmds) >= 0.02 - 1e-6
         errors[weight] = float(np.linalg.norm(c.robot.tcp_position(cmds[-1].q) - scene.target))

@@ -19,8 +19,7 @@ import pytest
 can = pytest.importorskip("can", reason="python-can is not installed (pip install python-can)")
 
 from hil.can_drives import DriveSim, parse_nodes, transition  # noqa: E402
-from ippo_ctrl.closed_loop import scene_for_seed  # noqa: E402
-from ippo_ctrl.controller import Controller, ControllerConfig, JointCommand  # noqa: E402
+from ippo_ctrl.controller import JointCommand  # noqa: E402
 from ippo_ctrl.hardware import (  # noqa: E402
     BackendError,
     CANBackend,
@@ -31,6 +30,7 @@ from ippo_ctrl.hardware import (  # noqa: E402
 )
 from ippo_ctrl.hardware import cia402 as c  # noqa: E402
 from ippo_ctrl.scene import START_Q  # noqa: E402
+from tests.hil_helpers import hybrid_controller, scene_on  # noqa: E402
 
 NODES = (1, 2, 3, 4, 5, 6)
 Q0 = np.array([0.1, -1.2, 1.0, 0.3, 0.2, -0.1])
@@ -250,10 +250,8 @@ def test_connect_without_drives_fails_with_a_clear_error(channel: str) -> None:
 
 
 def test_closed_loop_reaches_the_target_over_can(channel: str) -> None:
-    controller = Controller.from_pretrained("ur5e_reach_obstacles", config=ControllerConfig(mode="hybrid"))
-    scene = scene_for_seed(1001, controller.robot)
-    controller.set_target(scene.target)
-    controller.set_obstacles(scene.obstacles)
+    controller = hybrid_controller()
+    scene = scene_on(controller)
     with DriveSim(channel=channel, node_ids=NODES, q0=START_Q, heartbeat_period_s=0.02) as drives:
         backend = make_backend(channel, heartbeat_timeout_s=1.0)
         loop = ControlLoop(controller, backend, rate_hz=500, config=LoopConfig(), clock=SimulatedClock())
