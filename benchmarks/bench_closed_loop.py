@@ -7,7 +7,8 @@ three spheres), from the start pose ``START_Q``. Modes (``--modes``):
 * ``hybrid``: :class:`~ippo_ctrl.closed_loop.ClosedLoop` with ``Controller.from_pretrained("ur5e_reach_obstacles",
   ControllerConfig(mode="hybrid"))``: PyBullet at the 2 ms control cycle, position control on the command.
   Episodes last ``--hybrid-duration`` (default 10 s) so that one run answers both "within 5 s" (the env's 100
-  steps of 50 ms; the first 5 s of a longer episode are the same deterministic run) and "within 10 s".
+  steps of 50 ms; the first 5 s of a longer episode are the same deterministic run) and "within 10 s" (and
+  "within 20 s" with ``--hybrid-duration 20``).
 * ``policy``: the same with ``mode="policy"`` (the policy's joint targets, smoothed and filtered), ``--duration``
   (default 5 s).
 * ``env``: the unfiltered policy in the gym env in physics mode with the policy's env kwargs (what ``ippo-ctrl
@@ -144,7 +145,7 @@ def acceptance(modes: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     hybrid = modes.get("hybrid", {}).get("summary", {})
     if hybrid.get("scenes"):
-        for budget in ("5", "10"):
+        for budget in ("5", "10", "20"):
             key = f"2mm_within_{budget}s"
             if key in hybrid["success_rate"]:
                 share = hybrid["success_rate"][key]
@@ -215,7 +216,7 @@ class Report:
 
 def run_controller_mode(mode: str, args: argparse.Namespace, report: Report) -> None:
     duration = args.hybrid_duration if mode == "hybrid" else args.duration
-    budgets = tuple(sorted({args.duration, duration}))
+    budgets = tuple(sorted({args.duration, duration} | {b for b in (10.0, 20.0) if b <= duration}))
     controller = Controller.from_pretrained(POLICY, config=ControllerConfig(mode=mode))
     config = ClosedLoopConfig(duration_s=duration, thresholds_mm=tuple(args.thresholds))
     results: list[EpisodeResult] = []

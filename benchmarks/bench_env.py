@@ -5,6 +5,9 @@ For each env and mode:
 * single: one ``gymnasium.make`` env stepped in this process;
 * vectorised: ``--num-envs`` envs in two processes, this one and one worker (:class:`ippo_ctrl.envs.BatchedVectorEnv`),
   counted as env steps (``num_envs`` per vector step), and its ratio to single;
+* the same ``BatchedVectorEnv`` with every env in this process (``num_processes=1``), and the two-process
+  ratio to it: what the second process adds to the same envs (many env copies in one process step a little
+  slower than one env alone, which keeps its data in the core's caches);
 * for reference, Gymnasium's ``AsyncVectorEnv`` with two processes (one env each), and two single-env
   processes running at once without talking to each other: what two processes can get on this machine at
   all (its two virtual cores do not give twice one core's speed).
@@ -109,10 +112,13 @@ def _stats(rates: list[float], block_steps: int) -> dict[str, Any]:
     }
 
 
-def interleaved(blocks: dict[str, Block], repeats: int) -> dict[str, dict[str, Any]]:
+def interleaved(
+    blocks: dict[str, Block], repeats: int, also_vs: dict[str, str] | None = None
+) -> dict[str, dict[str, Any]]:
     """Warm each block up once, then time them in turn, ``repeats`` rounds (so that a change in the machine's
     speed during the run affects all alike); per block the env steps/s statistics and, from the second on,
-    the median over rounds of its rate divided by the first block's rate in the same round."""
+    the median over rounds of its rate divided by the first block's rate in the same round. ``also_vs``
+    maps a block to another reference block: ``speedup_vs_<reference>`` is computed the same way."""
     for run, _, _ in blocks.values():
         run()
     rates: dict[str, list[float]] = {name: [] for name in blocks}
@@ -129,6 +135,9 @@ def interleaved(blocks: dict[str, Block], repeats: int) -> dict[str, dict[str, A
         if name != first:
             ratios = [r / base for r, base in zip(rates[name], rates[first], strict=True)]
             out[name]["speedup_vs_single"] = round(statistics.median(ratios), 2)
+    for name, reference in (also_vs or {}).items():
+        ratios = [r / base for r, base in zip(rates[name], rates[reference], strict=True)]
+        out[name][f"speedup_vs_{reference}"] = round(statistics.median(ratios), 2)
     return out
 
 
@@ -208,14 +217,21 @@ def main() -> None:
                     vector_steps,
                     args.seed,
                 ),
+                "vectorised_1_process": vector_block(
+                    BatchedVectorEnv(env_id, num_envs, num_processes=1, env_kwargs={"mode": mode}),
+                    vector_steps,
+                    args.seed,
+                ),
             }
             if not args.skip_async:
                 async_env = gym.vector.AsyncVectorEnv([lambda e=env_id, m=mode: gym.make(e, mode=m) for _ in range(2)])
                 blocks["gymnasium_async_vector_env_2_processes"] = vector_block(
                     async_env, max(steps // 20, 20), args.seed
                 )
-            entry: dict[str, Any] = interleaved(blocks, args.repeats)
+            pairs = {"vectorised_2_processes": "vectorised_1_process"}
+            entry: dict[str, Any] = interleaved(blocks, args.repeats, pairs)
             entry["vectorised_2_processes"].update(num_envs=num_envs, layout="this process + 1 worker process")
+            entry["vectorised_1_process"].update(num_envs=num_envs, layout="every env in this process")
             if "gymnasium_async_vector_env_2_processes" in entry:
                 entry["gymnasium_async_vector_env_2_processes"].update(num_envs=2, layout="2 workers, 1 env each")
             one, vec = entry["single"], entry["vectorised_2_processes"]
@@ -225,7 +241,8 @@ def main() -> None:
             line = (
                 f"{name:<32} single {one['median_steps_per_s']:9.0f}/s   "
                 f"2 processes x {num_envs // 2} envs {vec['median_steps_per_s']:7.0f}/s "
-                f"({vec['speedup_vs_single']:.2f}x; two independent processes {ceiling['speedup_vs_single']:.2f}x)"
+                f"({vec['speedup_vs_single']:.2f}x; {vec['speedup_vs_vectorised_1_process']:.2f}x the same envs in one "
+                f"process; two independent processes {ceiling['speedup_vs_single']:.2f}x)"
             )
             if "gymnasium_async_vector_env_2_processes" in entry:
                 ref = entry["gymnasium_async_vector_env_2_processes"]

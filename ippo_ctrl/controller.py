@@ -39,7 +39,7 @@ import numpy as np
 
 from ippo_ctrl import _validate
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError, IppoCtrlError
-from ippo_ctrl.features import BASE_NAMES, Features
+from ippo_ctrl.features import BASE_NAMES, GEOMETRY_VALUES, OBSTACLE_FEATURES, Features, values_per_obstacle
 from ippo_ctrl.rl.policy import Policy
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import JointLimits, RobotModel
@@ -139,7 +139,9 @@ class ControllerConfig:
             until the TCP is ``HYBRID_EXIT_FACTOR`` times as far (hysteresis: no chattering at the boundary
             where the policy and the task term disagree).
         task_gain_per_s: Desired TCP velocity ``v = k (p_t - p_e)`` [1/s] of the task term.
-        task_speed_m_s: Cap on that velocity [m/s].
+        task_speed_m_s: Cap on that velocity [m/s]; 0.25, the default tool speed of UR's ``movel``. With the
+            0.1 m/s used before, the reaches that slide along an obstacle took 10.7-10.9 s (two of the 200
+            closed-loop scenes).
         task_damping: Damping ``lambda`` of the task term's least squares [m] (robust near singularities).
         task_weight: Weight [(s/m)^2] of the task in the safety filter's objective when the task's own joint
             velocity is blocked (against 1 [(s/rad)^2] on the distance to that velocity): high, so that the
@@ -149,7 +151,8 @@ class ControllerConfig:
             long [s], the policy has stalled (typically held by the safety filter in front of an obstacle)
             and the task term leads for the rest of the reach, wherever the TCP is; ``None``: never.
         stall_progress_m: The progress [m] that counts as not stalled.
-        far_distance_m: The ``d_obs`` value given to the policy for obstacle slots left empty [m].
+        far_distance_m: The ``d_obs`` value given to the policy for obstacle slots left empty [m] (with the
+            ``"geometry"`` obstacle features, such a slot's obstacle sits this far above the TCP and the arm).
     """
 
     control_rate_hz: float = 500.0
@@ -162,7 +165,7 @@ class ControllerConfig:
     tracking_tolerance_rad: float = 0.05
     hybrid_radius_m: float = 0.05
     task_gain_per_s: float = 5.0
-    task_speed_m_s: float = 0.1
+    task_speed_m_s: float = 0.25
     task_damping: float = 0.02
     task_weight: float = 100.0
     stall_s: float | None = 1.0
@@ -219,12 +222,21 @@ class Controller:
         nq = robot.nq
         if policy.action_size != nq:
             raise ConfigurationError(f"policy action_size must be {nq} (one per joint). Got: {policy.action_size}")
-        self._obstacle_slots = policy.observation_size - len(BASE_NAMES)
-        if self._obstacle_slots < 0:
-            raise ConfigurationError(
-                f"policy observation_size must be >= {len(BASE_NAMES)}. Got: {policy.observation_size}"
-            )
         kwargs = policy.env_kwargs
+        self._obstacle_features = str(kwargs.get("obstacle_features", "distance"))
+        if self._obstacle_features not in OBSTACLE_FEATURES:
+            raise ConfigurationError(
+                f"policy obstacle_features must be one of {', '.join(OBSTACLE_FEATURES)}. "
+                f"Got: {self._obstacle_features!r}"
+            )
+        per_obstacle = values_per_obstacle(self._obstacle_features)
+        extra = policy.observation_size - len(BASE_NAMES)
+        if extra < 0 or extra % per_obstacle:
+            raise ConfigurationError(
+                f"policy observation_size must be {len(BASE_NAMES)} + {per_obstacle} per obstacle "
+                f"(obstacle_features {self._obstacle_features!r}). Got: {policy.observation_size}"
+            )
+        self._obstacle_slots = extra // per_obstacle
         self._action_mode = policy.action_mode
         if self._action_mode not in ("delta", "absolute"):
             raise ConfigurationError(f"policy action_mode must be delta or absolute. Got: {self._action_mode!r}")
@@ -257,7 +269,7 @@ class Controller:
         self._q_low = self.limits.lower + margin
         self._q_high = self.limits.upper - margin
         self.collision = CollisionModel(robot)
-        self.features = Features(robot, self.collision if self._obstacle_slots > 0 else None)
+        self.features = Features(robot, self.collision if self._obstacle_slots > 0 else None, self._obstacle_features)
         self.safety_filter = SafetyFilter(robot, self.collision, self.limits, config.safety)
         self.smoother = Smoother(self.limits, self.dt_s)
         self._tcp_id = robot.model.getFrameId(robot.tcp_frame)
@@ -293,6 +305,7 @@ class Controller:
         jump = math.inf if self._target is None else float(np.linalg.norm(target - self._target))
         self._target = target
         self._scene_issue = self._scene_problem()
+        self._prepared = None
         if jump > self.config.hybrid_radius_m:
             self._forget_progress()
 
@@ -304,6 +317,7 @@ class Controller:
                 raise InvalidInputError(f"obstacles[{i}] must be a Sphere. Got: {type(obs).__name__}")
         self.collision.set_obstacles(obstacles)
         self._scene_issue = self._scene_problem()
+        self._prepared = None
 
     # -- run state --------------------------------------------------------------------------------------------
 
@@ -335,6 +349,9 @@ class Controller:
         self._q_target: np.ndarray | None = None
         self._cycle = 0
         self._stop_reason = ""
+        # The next policy query's observation, computed at the end of the cycle before it from the command
+        # that cycle sent (what the query would compute), so that a query cycle only runs the policy.
+        self._prepared: tuple[MotionState, np.ndarray] | None = None
         self._forget_progress()
 
     def _forget_progress(self) -> None:
@@ -416,7 +433,9 @@ class Controller:
         cfg = self.config
         queried = self._cycle % self.policy_period == 0 or self._q_target is None
         if queried:
-            action = self.policy.act(self._observation(cmd.q))
+            prepared = self._prepared
+            obs = prepared[1] if prepared is not None and prepared[0] is cmd else self._observation(cmd.q)
+            action = self.policy.act(obs)
             if not math.isfinite(sum(action.tolist())):
                 self._stop_reason = f"policy output is not finite: {action.tolist()}"
                 return self._brake(cmd, ())
@@ -457,6 +476,9 @@ class Controller:
             self._stop_reason = f"final guard: {failure}"
             return self._brake(cmd, result.active)
         self._cmd = out
+        # Spread a query's work over two cycles: the observation now (set_target, set_obstacles and reset
+        # drop it), the policy next cycle.
+        self._prepared = (out, self._observation(out.q)) if self._cycle % self.policy_period == 0 else None
         diag = Diagnostics(clearance, result.active, result.solve_time_s, "", queried)
         return JointCommand(out.q, out.qd, out.qdd, status, diag)
 
@@ -484,11 +506,20 @@ class Controller:
         slots = self._obstacle_slots
         if slots == 0:
             return obs
-        base, d_obs = obs[: len(BASE_NAMES)], np.sort(obs[len(BASE_NAMES) :])
+        nb = len(BASE_NAMES)
+        n = len(self.collision.obstacles)
+        base, d_obs = obs[:nb], obs[nb : nb + n]
         # More obstacles than the policy was trained with: it sees the nearest; fewer: the rest are far away.
-        d = np.full(slots, self.config.far_distance_m)
-        d[: min(slots, d_obs.shape[0])] = d_obs[:slots]
-        return np.concatenate([base, d])
+        order = np.argsort(d_obs, kind="stable")[:slots]
+        far = self.config.far_distance_m
+        d = np.full(slots, far)
+        d[: order.shape[0]] = d_obs[order]
+        if self._obstacle_features == "distance":
+            return np.concatenate([base, d])
+        geometry = np.zeros((slots, GEOMETRY_VALUES))
+        geometry[:, 2] = geometry[:, 5] = far  # an empty slot: an obstacle far above the arm and the TCP
+        geometry[: order.shape[0]] = obs[nb + n :].reshape(n, GEOMETRY_VALUES)[order]
+        return np.concatenate([base, d, geometry.ravel()])
 
     def _joint_target(self, q: np.ndarray, action: np.ndarray) -> np.ndarray:
         """The joint target [rad] of an action, as ``ippo_ctrl.envs.reach.UR5eReachEnv.step`` computes it."""

@@ -309,3 +309,76 @@ def test_request_stop_brakes_to_rest_with_the_reason(scripted: ScriptedPolicy) -
         assert cmd.diagnostics.reason == "operator pressed stop"
     assert statuses[0] == "stopping" and statuses[-1] == "stopped"
     assert not np.any(qd)
+
+
+class RecordingPolicy(ScriptedPolicy):
+    """Acts zero and keeps every observation it is given."""
+
+    def act(self, obs: object) -> np.ndarray:
+        self.__dict__.setdefault("seen", []).append(np.array(obs, dtype=float))
+        return np.zeros(6)
+
+
+@pytest.mark.parametrize("count", [2, 4])
+def test_geometry_observation_slots(tmp_path: Path, count: int) -> None:
+    """A policy trained on ``obstacle_features="geometry"`` sees the nearest obstacles first, each with its
+    six geometry values; empty slots hold an obstacle far above."""
+    from ippo_ctrl.features import Features
+    from ippo_ctrl.robot.collision import CollisionModel
+
+    kwargs = {"env_kwargs": {"obstacle_features": "geometry"}}
+    policy = RecordingPolicy.make(tmp_path / "g", observation_size=37, **kwargs)
+    controller = Controller(policy, ROBOT)
+    target = np.array([0.45, -0.45, 0.35])
+    spheres = [Sphere([0.2, -0.5, 0.6]), Sphere([0.5, -0.2, 0.3]), Sphere([0.6, -0.6, 0.5]), Sphere([0.1, -0.7, 0.3])]
+    obstacles = spheres[:count]
+    controller.set_target(target)
+    controller.set_obstacles(obstacles)
+    controller.step(RobotState(Q0, np.zeros(6), 0.0))
+    seen = policy.seen[0]
+    full = Features(ROBOT, CollisionModel(ROBOT, obstacles), "geometry")(Q0, target)
+    d = full[16 : 16 + count]
+    order = np.argsort(d)[:3]
+    np.testing.assert_allclose(seen[:16], full[:16], atol=1e-12)
+    geometry = full[16 + count :].reshape(count, 6)
+    for slot in range(3):
+        if slot < order.shape[0]:
+            assert seen[16 + slot] == pytest.approx(d[order[slot]], abs=1e-12)
+            np.testing.assert_allclose(seen[19 + 6 * slot : 25 + 6 * slot], geometry[order[slot]], atol=1e-12)
+        else:
+            far = controller.config.far_distance_m
+            assert seen[16 + slot] == far
+            np.testing.assert_array_equal(seen[19 + 6 * slot : 25 + 6 * slot], [0, 0, far, 0, 0, far])
+    assert np.all(np.diff(seen[16:19]) >= 0)
+    with pytest.raises(ConfigurationError, match="obstacle_features"):
+        Controller(ScriptedPolicy.make(tmp_path / "bad", observation_size=20, **kwargs), ROBOT)
+
+
+def test_query_observation_prepared_a_cycle_early_is_the_query_cycles_own(tmp_path: Path) -> None:
+    """The observation a query uses (computed at the end of the cycle before) is the features at the last
+    command with the current target; a target set in between is seen at once."""
+    from ippo_ctrl.features import Features
+    from ippo_ctrl.robot.collision import CollisionModel
+
+    policy = RecordingPolicy.make(tmp_path / "r", observation_size=19)
+    controller = Controller(policy, ROBOT)
+    first, moved = TCP0 + np.array([0.1, 0.0, 0.05]), TCP0 + np.array([0.0, 0.12, 0.0])
+    obstacles = [Sphere([0.3, -0.6, 0.3]), Sphere([0.6, -0.2, 0.4]), Sphere([0.1, -0.8, 0.5])]
+    controller.set_target(first)
+    controller.set_obstacles(obstacles)
+    features = Features(ROBOT, CollisionModel(ROBOT, obstacles))
+    period = controller.policy_period
+    q, qd = Q0.copy(), np.zeros(6)
+    sent = [Q0.copy()]  # sent[k]: the last command before cycle k
+    for k in range(3 * period + 1):
+        if k == 2 * period:
+            controller.set_target(moved)  # after the cycle that prepared query 2, before the query
+        cmd = controller.step(RobotState(q, qd, k * 0.002))
+        q, qd = cmd.q, cmd.qd
+        sent.append(q.copy())
+    assert len(policy.seen) == 4
+    for query, obs in enumerate(policy.seen):
+        target = first if query < 2 else moved
+        expected = features(sent[query * period], target)
+        expected[16:] = np.sort(expected[16:])  # the controller gives the nearest obstacle first
+        np.testing.assert_allclose(obs, expected, atol=1e-12)

@@ -103,6 +103,29 @@ def test_reward_is_the_papers_equation(mode: str) -> None:
         env.close()
 
 
+def test_geometry_observation_option() -> None:
+    """``obstacle_features="geometry"``: 37 values, the first 19 and the rewards those of the paper's state."""
+    geometry = gym.make("ippo_ctrl/UR5eReachObstacles-v0", mode="kinematic", obstacle_features="geometry")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(geometry.unwrapped, skip_render_check=True)
+    assert not [str(w.message) for w in caught]
+    assert geometry.observation_space.shape == (37,)
+    paper = gym.make("ippo_ctrl/UR5eReachObstacles-v0", mode="kinematic")
+    obs_g, rew_g = _rollout(geometry, seed=5, steps=40)
+    obs_p, rew_p = _rollout(paper, seed=5, steps=40)
+    assert rew_g == rew_p and len(obs_g) == len(obs_p)
+    for (
+        g,
+        p,
+    ) in zip(obs_g, obs_p, strict=True):
+        np.testing.assert_array_equal(g[:19], p)
+    env = geometry.unwrapped
+    np.testing.assert_allclose(obs_g[-1], env.features(env.q, env.target), rtol=0, atol=1e-6)
+    geometry.close()
+    paper.close()
+
+
 def test_reward_hand_computed_in_the_env() -> None:
     """Obstacle-free, target 0.1 m straight above the TCP at the start pose: R = -(1e-5 + ln(0.0101))."""
     env = UR5eReachEnv(mode="kinematic")

@@ -1,4 +1,4 @@
-"""The observation: layout, values, and the 16/19 sizes."""
+"""The observation: layout, values, the 16/19 sizes, and the optional obstacle geometry (37 values)."""
 
 from __future__ import annotations
 
@@ -6,8 +6,17 @@ import numpy as np
 import pytest
 
 from ippo_ctrl import Sphere
-from ippo_ctrl.features import BASE_NAMES, ERROR_INDEX, OBSERVATION_NAMES, Features, observation_size
+from ippo_ctrl.exceptions import UnknownNameError
+from ippo_ctrl.features import (
+    BASE_NAMES,
+    ERROR_INDEX,
+    OBSERVATION_NAMES,
+    Features,
+    observation_names,
+    observation_size,
+)
 from ippo_ctrl.robot import CollisionModel, RobotModel
+from ippo_ctrl.robot.collision import FEATURE_LINKS
 from ippo_ctrl.scene import START_Q, SceneSampler
 from tests.dh_oracle import dh_frames
 
@@ -64,3 +73,60 @@ def test_observation_follows_obstacle_updates(robot: RobotModel) -> None:
     after = features(q, [0.5, -0.5, 0.3])
     np.testing.assert_array_equal(before[:16], after[:16])
     assert before[17] != after[17] and before[18] != after[18]
+
+
+def test_geometry_features_place_each_obstacle(robot: RobotModel) -> None:
+    sampler = SceneSampler(robot, n_obstacles=3)
+    rng = np.random.default_rng(23)
+    assert observation_size(3, "geometry") == 37 and len(observation_names(3, "geometry")) == 37
+    assert observation_names(3, "geometry")[19:25] == tuple(f"obs_1_{s}" for s in ("wx", "wy", "wz", "cx", "cy", "cz"))
+    for _ in range(20):
+        scene = sampler.sample(rng)
+        collision = CollisionModel(robot, scene.obstacles)
+        features = Features(robot, collision, obstacle_features="geometry")
+        q = np.asarray(START_Q) + rng.uniform(-0.3, 0.3, size=6)
+        obs = features(q, scene.target)
+        assert obs.shape == (37,) and features.size == 37 and features.names == observation_names(3, "geometry")
+        np.testing.assert_allclose(obs[:19], Features(robot, collision)(q, scene.target), atol=0)
+        ee = dh_frames(q)[-1][:3, 3]
+        for k, sphere in enumerate(scene.obstacles):
+            witness, offset = obs[19 + 6 * k : 22 + 6 * k], obs[22 + 6 * k : 25 + 6 * k]
+            # The witness vector runs from a point of the links to the centre, one radius beyond the surface.
+            assert np.linalg.norm(witness) == pytest.approx(obs[16 + k] + sphere.radius, abs=1e-9)
+            np.testing.assert_allclose(offset, sphere.center - ee, atol=1e-9)
+        # The witness vector starts on the surface of the capsule nearest to the obstacle, computed here from
+        # the capsules' segments (Pinocchio frames, no Coal).
+        for k, sphere in enumerate(scene.obstacles):
+            start = sphere.center - obs[19 + 6 * k : 22 + 6 * k]
+            gaps = [
+                (_segment_distance(sphere.center, a, b) - rad, a, b, rad) for a, b, rad in _feature_capsules(robot, q)
+            ]
+            gap, a, b, rad = min(gaps, key=lambda g: g[0])
+            assert gap - sphere.radius == pytest.approx(obs[16 + k], abs=1e-7)
+            assert _segment_distance(start, a, b) == pytest.approx(rad, abs=1e-6)
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    t = float(np.clip((p - a) @ (b - a) / max(float((b - a) @ (b - a)), 1e-18), 0.0, 1.0))
+    return float(np.linalg.norm(p - (a + t * (b - a))))
+
+
+def _feature_capsules(robot: RobotModel, q: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """The five moving links' capsules in the base frame: (end a, end b, radius)."""
+    links = {link for group in FEATURE_LINKS.values() for link in group}
+    out = []
+    for cap in robot.capsules:
+        if cap.link in links:
+            pose = robot.frame_pose(q, cap.link)
+            out.append(
+                (pose[:3, :3] @ np.array(cap.a) + pose[:3, 3], pose[:3, :3] @ np.array(cap.b) + pose[:3, 3], cap.radius)
+            )
+    return out
+
+
+def test_geometry_features_without_obstacles_and_unknown_names(robot: RobotModel) -> None:
+    features = Features(robot, CollisionModel(robot), obstacle_features="geometry")
+    q = np.asarray(START_Q)
+    np.testing.assert_array_equal(features(q, [0.5, -0.5, 0.3]), Features(robot)(q, [0.5, -0.5, 0.3]))
+    with pytest.raises(UnknownNameError, match="obstacle_features"):
+        Features(robot, obstacle_features="directions")

@@ -35,4 +35,6 @@ def test_model_card_figures_reproduce(name: str) -> None:
     result = evaluate(policy, EvalConfig(episodes=recorded["episodes"], env_kwargs={"mode": "kinematic"}))
     assert [r["success_rate"] for r in result["thresholds"]] == [r["success_rate"] for r in recorded["thresholds"]]
     assert result["collision_rate"] == recorded["collision_rate"]
-    assert result["final_error_mm"]["mean"] == pytest.approx(recorded["final_error_mm"]["mean"], rel=1e-9)
+    # Success and collisions reproduce exactly; the mean error to float rounding: a fresh install's wheels
+    # (numpy, pinocchio, torch) may round a chaotic episode's last bits differently (4e-9 relative seen).
+    assert result["final_error_mm"]["mean"] == pytest.approx(recorded["final_error_mm"]["mean"], rel=1e-6)

@@ -65,7 +65,7 @@ from gymnasium import spaces
 
 from ippo_ctrl import _validate
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError
-from ippo_ctrl.features import ERROR_INDEX, Features, observation_size
+from ippo_ctrl.features import ERROR_INDEX, GEOMETRY_VALUES, OBSTACLE_FEATURES, Features, observation_size
 from ippo_ctrl.reward import RewardConfig, reach_reward, reward_config
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import RobotModel
@@ -102,6 +102,9 @@ class ReachConfig:
             joint constraints against exactly these collisions; the Controller's safety filter does the same
             job in deployment. Obstacles are never shielded: avoiding them is the learned skill. Off by default.
         robot: Shipped robot description (``"ur5e"``: TCP at the flange).
+        obstacle_features: ``"distance"`` (the paper's ``d_obs``, 16 + n values) or ``"geometry"`` (also
+            each obstacle's position relative to the nearest link point and to the TCP, 16 + 7 n values; see
+            :mod:`ippo_ctrl.features`).
     """
 
     n_obstacles: int = 0
@@ -119,9 +122,11 @@ class ReachConfig:
     start_noise_rad: float = 0.0
     robot: str = "ur5e"
     shield: bool = False
+    obstacle_features: str = "distance"
 
     def __post_init__(self) -> None:
         _validate.known_name(self.mode, MODES, "mode")
+        _validate.known_name(self.obstacle_features, OBSTACLE_FEATURES, "obstacle_features")
         _validate.known_name(self.action_mode, ACTION_MODES, "action_mode")
         for name in ("n_obstacles", "substeps", "solver_iterations", "episode_steps"):
             value = getattr(self, name)
@@ -143,11 +148,14 @@ class ReachConfig:
             )
 
 
-def _bounds(robot: RobotModel, n_obstacles: int) -> tuple[np.ndarray, np.ndarray]:
+def _bounds(robot: RobotModel, n_obstacles: int, obstacle_features: str) -> tuple[np.ndarray, np.ndarray]:
     """Observation bounds: joint limits widened by 0.5 rad (the physics may overshoot a little), positions
-    within 2 m of the base (the arm reaches about 1 m), distances up to 4 m."""
+    within 2 m of the base (the arm reaches about 1 m), distances and obstacle offsets up to 4 m."""
+    n_geometry = GEOMETRY_VALUES * n_obstacles if obstacle_features == "geometry" else 0
     low = [*(robot.limits.lower - 0.5).tolist(), *[-2.0] * 6, 0.0, *[-4.0] * 3, *[-1.0] * n_obstacles]
     high = [*(robot.limits.upper + 0.5).tolist(), *[2.0] * 6, 4.0, *[4.0] * 3, *[4.0] * n_obstacles]
+    low += [-4.0] * n_geometry
+    high += [4.0] * n_geometry
     return np.array(low, dtype=np.float32), np.array(high, dtype=np.float32)
 
 
@@ -160,7 +168,7 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         mode: ``"physics"`` or ``"kinematic"``.
         action_mode: ``"delta"`` or ``"absolute"``.
         max_delta_rad, a_max_rad, dt_s, substeps, solver_iterations, episode_steps, success_threshold_m,
-        terminate_on_collision, start_noise_rad, robot: See :class:`ReachConfig`.
+        terminate_on_collision, start_noise_rad, robot, shield, obstacle_features: See :class:`ReachConfig`.
         reward: ``"paper"``, ``"authors"``, a :class:`ippo_ctrl.reward.RewardConfig` or a mapping of its fields.
         render_size: Image size (width, height) [pixels] for ``"rgb_array"``.
     """
@@ -186,6 +194,7 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         start_noise_rad: float = 0.0,
         robot: str = "ur5e",
         shield: bool = False,
+        obstacle_features: str = "distance",
         render_size: tuple[int, int] = (480, 360),
     ) -> None:
         if render_mode is not None:
@@ -207,6 +216,7 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
             start_noise_rad=start_noise_rad,
             robot=robot,
             shield=shield,
+            obstacle_features=obstacle_features,
         )
         if len(render_size) != 2 or min(render_size) < 1:
             raise ConfigurationError(f"render_size must be (width, height) >= 1 pixel. Got: {render_size!r}")
@@ -227,17 +237,17 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         # Until the first reset, the obstacles wait far from the robot.
         parked = [Sphere(np.array([10.0, 10.0 + i, 10.0]), self._sampler.region.radius) for i in range(cfg.n_obstacles)]
         self._collision = CollisionModel(self.robot, parked)
-        self._features = Features(self.robot, self._collision if cfg.n_obstacles else None)
+        self._features = Features(self.robot, self._collision if cfg.n_obstacles else None, cfg.obstacle_features)
         self._reward = cfg.reward
         # The reward's table and self clearance term, and the shield, need those pairs alone (no obstacles).
         self._structure = CollisionModel(self.robot) if cfg.reward.w_clearance or cfg.shield else None
 
         bound = 1.0 if cfg.action_mode == "delta" else cfg.a_max_rad
         self.action_space = spaces.Box(-bound, bound, shape=(nq,), dtype=np.float32)
-        low, high = _bounds(self.robot, cfg.n_obstacles)
+        low, high = _bounds(self.robot, cfg.n_obstacles, cfg.obstacle_features)
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
         self._a_low, self._a_high = -bound, bound
-        self._obs_size = observation_size(cfg.n_obstacles)
+        self._obs_size = observation_size(cfg.n_obstacles, cfg.obstacle_features)
 
         self._sim: Any = None  # PyBulletSim of the physics mode, or the one that renders the kinematic mode
         self._sim_obstacles: tuple[Sphere, ...] | None = None
@@ -343,7 +353,7 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         obs, info = self._observe(q_new, collision)
         info["shielded"] = shielded
         self._steps += 1
-        d_obs = self._obs64[_D_OBS_START:].tolist()
+        d_obs = self._obs64[_D_OBS_START : _D_OBS_START + cfg.n_obstacles].tolist()
         clearance = self._structure.min_distance(q_new) if self._structure is not None else math.inf
         reward = reach_reward(info["error"], d_obs, info["collision"], self._reward, clearance)
         terminated = info["is_success"] or (cfg.terminate_on_collision and info["collision"])

@@ -365,6 +365,24 @@ class CollisionModel:
             out.append(results[k][pin.computeDistances(gm, gd)].min_distance)
         return out
 
+    def _obstacle_witnesses(self, q: np.ndarray) -> tuple[list[float], list[np.ndarray]]:
+        """:meth:`_obstacle_distances` and, per obstacle, the point of the five links nearest to it [m]."""
+        model, data, gm = self.robot.model, self.robot.data, self.geometry_model
+        if not self._feature_data:
+            pin.forwardKinematics(model, data, q)
+            return [], []
+        distances, points = [], []
+        for k, gd in enumerate(self._feature_data):
+            if k == 0:
+                nearest = pin.computeDistances(model, data, gm, gd, q)
+            else:
+                pin.updateGeometryPlacements(model, data, gm, gd)
+                nearest = pin.computeDistances(gm, gd)
+            result = self._feature_results[k][nearest]
+            distances.append(result.min_distance)
+            points.append(result.getNearestPoint1())
+        return distances, points
+
     def all_distances(self, q: object) -> Distances:
         """Every pair's signed distance, witness points and normal at ``q`` [rad] (see :class:`Distances`)."""
         q = self.robot.check_q(q)

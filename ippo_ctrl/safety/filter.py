@@ -45,13 +45,16 @@ SOLVER_OPTIONS: dict[str, dict[str, object]] = {
 }
 #: A solution may exceed a row of ``G x <= h`` by this much [same units as h] before it counts as failed.
 #: daqp's answers on our rows (some 40x scaled lead rows, some with near-zero gradients) miss by up to ~1e-5;
-#: on a distance row 1e-4 m/s is 0.2 um over a 2 ms cycle, a hundredth of :data:`CLEARANCE_BUFFER_M`, and the
+#: on a distance row 1e-4 m/s is 0.2 um over a 2 ms cycle, far below :data:`CLEARANCE_BUFFER_M`, and the
 #: final guard still checks every clearance exactly.
 FEASIBILITY_TOL = 1e-4
-#: The distance rows keep this much [m] beyond each clearance. They are first order in ``dt``; over one 2 ms
-#: cycle the distance's curvature costs up to a few micrometres, which would otherwise take a pair a hair
-#: inside its clearance and make the controller's final guard (exact, at the clearance) stop the arm.
-CLEARANCE_BUFFER_M = 2e-5
+#: The distance rows keep this much [m] beyond each clearance. They are first order in ``dt``: a link sliding
+#: along an obstacle at speed ``v`` loses about ``v^2 dt^2 / (2 R)`` per cycle to the distance's curvature
+#: (``R`` the radii of the pair), which the damper wins back only at ``(d - d_s) dt / tau``, so the pair
+#: settles ``v^2 dt tau / (2 R)`` inside the rows' clearance: 45 um at 0.25 m/s around a 2.5 cm sphere and a
+#: 4.5 cm capsule, 0.7 mm at 1 m/s. Without the buffer that is inside the clearance, and the controller's
+#: final guard (exact, at the clearance) stops the arm. 1 mm covers link speeds up to about 1.2 m/s.
+CLEARANCE_BUFFER_M = 1e-3
 
 
 @dataclass(frozen=True)
