@@ -8,8 +8,10 @@ Two scenes, each ``--cycles`` control cycles from the UR5e start pose, on one co
 
 Every QP the filter solved in the adversarial scene is then solved again by each qpsolvers backend
 (``daqp``, ``osqp``, ``proxqp``): time (median, p99), failures, and distance to the default's solution.
-Writes ``benchmarks/results/controller.json``. The load average is recorded: compare only numbers measured
-in one run.
+Writes ``benchmarks/results/controller.json``. The load average is recorded, and so is the host's speed on two
+fixed workloads (``calibration``: a pure-Python loop and one Coal distance pass over every pair of the
+scene): this machine's speed changes by up to 2x from day to day, so compare only numbers measured in one
+run, and numbers from different days only together with their calibration.
 
     python benchmarks/bench_controller.py
 """
@@ -29,6 +31,7 @@ import numpy as np
 import ippo_ctrl.safety.filter as filter_module
 from ippo_ctrl.controller import Controller, RobotState
 from ippo_ctrl.rl.policy import Policy
+from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.safety import SOLVERS, solve_qp
 from ippo_ctrl.scene import START_Q
@@ -93,6 +96,26 @@ def run(controller: Controller, cycles: int) -> dict[str, object]:
     }
 
 
+def calibration(collision: CollisionModel, repeats: int = 7) -> dict[str, float]:
+    """The host's speed today: medians of a fixed pure-Python loop and of one Coal distance pass."""
+    loop_s, coal_s = [], []
+    q = Q0.copy()
+    for _ in range(repeats):
+        start = time.perf_counter()
+        total = 0
+        for i in range(1_000_000):
+            total += i
+        loop_s.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        for _ in range(1000):
+            collision.min_distance(q)
+        coal_s.append((time.perf_counter() - start) / 1000)
+    return {
+        "python_loop_1e6_ms": float(np.median(loop_s)) * 1e3,
+        "coal_min_distance_us": float(np.median(coal_s)) * 1e6,
+    }
+
+
 def compare_solvers(problems: list) -> dict[str, dict[str, float]]:
     reference = [solve_qp(p, "daqp").x for p in problems]
     table = {}
@@ -112,7 +135,7 @@ def compare_solvers(problems: list) -> dict[str, dict[str, float]]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--cycles", type=int, default=3000)
+    parser.add_argument("--cycles", type=int, default=10000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=RESULTS / "controller.json")
     args = parser.parse_args()
@@ -158,6 +181,7 @@ def main() -> None:
             "python": platform.python_version(),
             "load_average_1_5_15": list(os.getloadavg()),
             "cpus": os.cpu_count(),
+            "calibration": calibration(CollisionModel(robot, obstacles)),
         },
         "cycles": args.cycles,
         "target": {"step_median_us": 150, "step_p99_us": 400, "qp_p99_us": 100},
