@@ -25,6 +25,7 @@ shared, and latencies are only comparable within one run.
 
     python benchmarks/bench_closed_loop.py --scenes 10      # a check, about a minute
     python benchmarks/bench_closed_loop.py                  # 200 scenes per mode, about 15 minutes here
+    python benchmarks/bench_closed_loop.py --hybrid-duration 20   # the committed results, about 25 minutes
 """
 
 from __future__ import annotations

@@ -6,6 +6,12 @@ Two scenes, each ``--cycles`` control cycles from the UR5e start pose, on one co
   limits most cycles (the latency that matters);
 * ``random MLP``: a random 2 x 256 actor (the deployable ``Policy``'s size) among three obstacles.
 
+``statuses`` counts the cycles by status; ``step_running`` times only the ``ok`` and ``limited`` cycles (a
+controlled stop's cycles are cheaper: no policy, no QP). The random MLP drives the wrist 3 joint into its
+position limit and the controller stops after about 5,500 cycles (the position bound is braking-aware but
+not jerk-aware; see the issue note), so its ``step`` figures mix both kinds and ``step_running`` is the one
+to read.
+
 Every QP the filter solved in the adversarial scene is then solved again by each qpsolvers backend
 (``daqp``, ``osqp``, ``proxqp``): time (median, p99), failures, and distance to the default's solution.
 Writes ``benchmarks/results/controller.json``. The load average is recorded, and so is the host's speed on two
@@ -74,13 +80,15 @@ def percentiles(values_s: list[float]) -> dict[str, float]:
 def run(controller: Controller, cycles: int) -> dict[str, object]:
     q, qd = Q0.copy(), np.zeros(6)
     step_s, solve_s, statuses = [], [], {}
-    policy_s, other_s = [], []
+    policy_s, other_s, running_s = [], [], []
     clearance = np.inf
     for k in range(cycles):
         start = time.perf_counter()
         cmd = controller.step(RobotState(q, qd, k * 0.002))
         step_s.append(time.perf_counter() - start)
         (policy_s if cmd.diagnostics.policy_queried else other_s).append(step_s[-1])
+        if cmd.status in ("ok", "limited"):  # a stopping or stopped cycle skips the policy and the QP
+            running_s.append(step_s[-1])
         if cmd.diagnostics.solve_time_s > 0:
             solve_s.append(cmd.diagnostics.solve_time_s)
         statuses[cmd.status] = statuses.get(cmd.status, 0) + 1
@@ -88,6 +96,7 @@ def run(controller: Controller, cycles: int) -> dict[str, object]:
         q, qd = cmd.q, cmd.qd
     return {
         "step": percentiles(step_s),
+        "step_running": percentiles(running_s),
         "step_with_policy_query": percentiles(policy_s),
         "step_without_policy_query": percentiles(other_s),
         "qp_solve": percentiles(solve_s),

@@ -78,17 +78,25 @@ def test_sphere_capsule_distance_is_point_segment_minus_radii(robot: RobotModel)
 
 
 def test_table_distance_is_lowest_capsule_point(robot: RobotModel) -> None:
+    """Each capsule meets the table through its two end spheres: each row is its end's height less the radius,
+    and the smaller of the two is the capsule's distance (its lowest point)."""
     rng = np.random.default_rng(12)
+    model = CollisionModel(robot)
     for _ in range(100):
         q = rng.uniform(robot.limits.lower, robot.limits.upper)
-        model = CollisionModel(robot)
         result = model.all_distances(q)
         segments = capsule_segments(robot, q)
         rows = [i for i, p in enumerate(result.pairs) if p.kind == "table"]
-        assert rows
+        capsules = {result.pairs[row].capsule for row in rows}
+        assert len(rows) == 2 * len(capsules) > 0
         for row in rows:
             a, b, r = segments[result.pairs[row].capsule]
-            assert abs(result.distance[row] - (min(a[2], b[2]) - r)) <= 1e-9
+            end = a if result.pairs[row].end == "a" else b
+            assert abs(result.distance[row] - (end[2] - r)) <= 1e-9
+        for name in capsules:
+            a, b, r = segments[name]
+            lowest = min(result.distance[row] for row in rows if result.pairs[row].capsule == name)
+            assert abs(lowest - (min(a[2], b[2]) - r)) <= 1e-9
 
 
 def test_self_collision_distance_matches_segment_oracle(robot: RobotModel) -> None:

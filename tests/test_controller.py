@@ -382,3 +382,18 @@ def test_query_observation_prepared_a_cycle_early_is_the_query_cycles_own(tmp_pa
         expected = features(sent[query * period], target)
         expected[16:] = np.sort(expected[16:])  # the controller gives the nearest obstacle first
         np.testing.assert_allclose(obs, expected, atol=1e-12)
+
+
+def test_a_capsule_tilting_past_level_near_the_table_is_braked_in_time() -> None:
+    """A low, far target (evaluation seed 2147496405 of the obstacle-free task): the gripper capsule comes
+    down to the table tilted, and its far end overtakes the near one as the lowest point. With one row per
+    capsule the table distance's gradient jumped there (0.04 to 0.10 m/s of approach in one cycle), the QP had
+    no solution within the jerk limit and the arm stopped 100 mm short; with a row per capsule end (each end's
+    distance is smooth) the far end is braked while it approaches and the reach completes."""
+    c = Controller.from_pretrained("ur5e_reach", config=ControllerConfig(mode="hybrid"))
+    target = np.array([0.884, -0.045, 0.066])
+    c.set_target(target)
+    cmds = run(c, 4000)
+    assert {cmd.status for cmd in cmds} <= {"ok", "limited"}, c.stop_reason
+    assert min(cmd.diagnostics.min_clearance_m for cmd in cmds) >= c.config.safety.table_clearance_m
+    assert float(np.linalg.norm(c.robot.tcp_position(cmds[-1].q) - target)) < 1e-4

@@ -6,8 +6,10 @@ Two queries, one geometry model:
   distance to the five moving links (upper arm, forearm, wrist 1, wrist 2, wrist 3 with any tool), the base and
   shoulder excluded. Each obstacle has its own ``GeometryData`` with only its pairs active, so Coal's
   ``computeDistances`` returns the nearest pair directly and Python reads one result per obstacle.
-* :meth:`CollisionModel.all_distances`: every (capsule, obstacle), (capsule, table) and self-collision pair
-  with the signed distance, both witness points and the normal (reads every pair: for tests and tools).
+* :meth:`CollisionModel.all_distances`: every (capsule, obstacle), (capsule end, table) and self-collision
+  pair with the signed distance, both witness points and the normal (reads every pair: for tests and tools).
+  A capsule meets the table through the two spheres at the ends of its segment (two pairs, ``PairInfo.end``):
+  the smaller of their distances is the capsule's, and each is smooth where the capsule's is not.
 * :meth:`CollisionModel.near_set` is the safety filter's query: the same pairs, grouped (one
   ``GeometryData`` per obstacle, one for the table, one for self-collision). Coal computes a group in a few
   microseconds and returns its nearest pair; Python reads the rest of a group only when that nearest pair is
@@ -65,6 +67,8 @@ class PairInfo:
         other: ``"obstacle_<i>"``, ``"table"``, or the name of the other robot capsule.
         other_link: Link of the other capsule for ``"self"`` pairs, else ``None``.
         obstacle: Obstacle index for ``"obstacle"`` pairs, else -1.
+        end: For ``"table"`` pairs, which end of the capsule's segment (``"a"`` or ``"b"``) the pair's sphere
+            sits on (see :class:`CollisionModel`); else ``""``.
     """
 
     kind: str
@@ -73,6 +77,7 @@ class PairInfo:
     other: str
     other_link: str | None = None
     obstacle: int = -1
+    end: str = ""
 
 
 class NearPair(NamedTuple):
@@ -201,6 +206,17 @@ def _capsule_object(robot: RobotModel, capsule: CapsuleGeometry) -> pin.Geometry
     return pin.GeometryObject(capsule.name, frame.parentJoint, frame_id, placement, shape)
 
 
+def _end_sphere_object(robot: RobotModel, capsule: CapsuleGeometry, end: str) -> pin.GeometryObject:
+    """The sphere of radius ``capsule.radius`` around one end (``"a"`` or ``"b"``) of the capsule's segment."""
+    frame_id = robot.model.getFrameId(capsule.link)
+    frame = robot.model.frames[frame_id]
+    point = np.asarray(capsule.a if end == "a" else capsule.b, dtype=float)
+    placement = frame.placement * pin.SE3(np.eye(3), point)
+    return pin.GeometryObject(
+        f"{capsule.name}_{end}", frame.parentJoint, frame_id, placement, coal.Sphere(capsule.radius)
+    )
+
+
 def _world_object(name: str, shape: coal.ShapeBase, translation: np.ndarray) -> pin.GeometryObject:
     return pin.GeometryObject(name, 0, 0, pin.SE3(np.eye(3), translation), shape)
 
@@ -252,10 +268,17 @@ class CollisionModel:
                 gm.addCollisionPair(pin.CollisionPair(cid, oid))
                 pairs.append(PairInfo("obstacle", cap.link, cap.name, f"obstacle_{k}", obstacle=k))
         if table_id is not None:
-            for cid, cap in zip(capsule_ids, robot.capsules, strict=True):
+            # Each capsule meets the table through the spheres at its two ends: a capsule's distance to a
+            # half-space is the smaller of theirs (exactly: it is linear along the segment), and each end's
+            # distance is smooth, where the capsule's jumps from one end to the other as the capsule tilts
+            # past level (its gradient changes at once, and a distance row sees the far end's approach only
+            # when it is already nearest, too late to brake within the jerk limit).
+            for cap in robot.capsules:
                 if cap.link not in TABLE_EXEMPT_LINKS:
-                    gm.addCollisionPair(pin.CollisionPair(cid, table_id))
-                    pairs.append(PairInfo("table", cap.link, cap.name, "table"))
+                    for end in ("a", "b"):
+                        sphere_id = gm.addGeometryObject(_end_sphere_object(robot, cap, end))
+                        gm.addCollisionPair(pin.CollisionPair(sphere_id, table_id))
+                        pairs.append(PairInfo("table", cap.link, cap.name, "table", end=end))
         if self.self_collision:
             near, far = SELF_COLLISION_GROUPS
             for cid, cap in zip(capsule_ids, robot.capsules, strict=True):

@@ -17,7 +17,9 @@ def table_clearance(
     clearance_m: float,
     params: DamperParams,
 ) -> Constraint:
-    """One row per (capsule, table) pair inside the influence distance (``near``: pairs of kind ``"table"``).
+    """One row per (capsule end, table) pair inside the influence distance (``near``: pairs of kind
+    ``"table"``; each capsule meets the table through the spheres at its two ends, see
+    :class:`~ippo_ctrl.robot.collision.PairInfo`).
 
     The table is the half-space ``{p : n_t^T p <= c}``; Coal's normal ``n = -n_t`` points from the capsule
     into it and the table does not move, so with ``J_p`` the witness point's Jacobian:
