@@ -7,10 +7,9 @@ Two scenes, each ``--cycles`` control cycles from the UR5e start pose, on one co
 * ``random MLP``: a random 2 x 256 actor (the deployable ``Policy``'s size) among three obstacles.
 
 ``statuses`` counts the cycles by status; ``step_running`` times only the ``ok`` and ``limited`` cycles (a
-controlled stop's cycles are cheaper: no policy, no QP). The random MLP drives the wrist 3 joint into its
-position limit and the controller stops after about 5,500 cycles (the position bound is braking-aware but
-not jerk-aware; see the issue note), so its ``step`` figures mix both kinds and ``step_running`` is the one
-to read.
+controlled stop's cycles are cheaper: no policy, no QP), so that a run that ends in a stop cannot flatter
+the figures. (Until the position limit got its jerk-aware lead bound, the random MLP drove the wrist 3 joint
+into its limit and the controller stopped after about 5,500 of the 10,000 cycles.)
 
 Every QP the filter solved in the adversarial scene is then solved again by each qpsolvers backend
 (``daqp``, ``osqp``, ``proxqp``): time (median, p99), failures, and distance to the default's solution.

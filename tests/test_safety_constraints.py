@@ -311,3 +311,37 @@ def test_joint_bounds_stay_feasible_while_accelerating_into_the_velocity_limit(s
         q, qd = q + x * DT, x
         assert np.all(np.abs(qd) <= v + 1e-12), k
     assert worst <= 0.0, f"velocity bound inconsistent with the jerk row by {worst:.3g} rad/s"
+
+
+@pytest.mark.parametrize("reaction_s", [0.08, 0.2])
+def test_joint_bounds_stay_feasible_while_accelerating_into_a_position_limit(reaction_s: float) -> None:
+    """Every joint driven toward its upper position limit at the edge of the box (the largest velocity the
+    bounds allow, every cycle), the case where a random policy once met the limit still accelerating: the
+    braking bound fell faster than the jerk limit let the velocity follow (lb > ub, the filter stopped the
+    arm). With the position lead the bounds stay consistent, the joint comes to rest inside the margin, and
+    the compiled lead row is the module's position_lead_bounds."""
+    from ippo_ctrl.safety._kernels import joint_bounds
+    from ippo_ctrl.safety.position_limit import position_lead_bounds
+
+    margin = 0.02
+    upper_m, lower_m = LIM.upper - margin, LIM.lower + margin
+    q, qd, qdd = LIM.upper - 1.0, np.zeros(6), np.zeros(6)
+    worst = -np.inf
+    for k in range(3000):
+        lo, hi, lb, ub = joint_bounds(
+            q, qd, qdd, upper_m, lower_m, LIM.velocity, LIM.acceleration, LIM.jerk, DT, reaction_s
+        )
+        if k % 100 == 0:
+            low, high = np.max(lo[:4], axis=0), np.min(hi[:4], axis=0)
+            ref = position_lead_bounds(
+                MotionState(q, qd, qdd), LIM.lower, LIM.upper, LIM.acceleration, DT, reaction_s, margin, low, high
+            )
+            np.testing.assert_allclose(lo[4], ref[0], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(hi[4], ref[1], rtol=0, atol=1e-12)
+        worst = max(worst, float(np.max(lb - ub)))
+        x = np.minimum(np.maximum(ub, lb), ub) if np.all(lb <= ub) else ub
+        qdd = (x - qd) / DT
+        q, qd = q + x * DT, x
+        assert np.all(q <= upper_m + 1e-12), k
+    assert worst <= 0.0, f"position bound inconsistent with the jerk row by {worst:.3g} rad/s"
+    np.testing.assert_allclose(qd, 0.0, atol=1e-6)  # at rest against the limit

@@ -42,11 +42,14 @@ def joint_bounds(
     dt: float,
     reaction_s: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Rows 0-3 of ``lo, hi`` (4, nq): position, velocity, acceleration and jerk bounds on ``x`` [rad/s];
-    and their intersection ``lb, ub`` (nq,). ``upper_m``/``lower_m`` are the position limits less the margin."""
+    """Rows 0-4 of ``lo, hi`` (5, nq): position, velocity, acceleration, jerk and position-lead bounds on ``x``
+    [rad/s]; and their intersection ``lb, ub`` (nq,). ``upper_m``/``lower_m`` are the position limits less the
+    margin; ``reaction_s`` is also the position lead's time (see
+    :func:`~ippo_ctrl.safety.position_limit.position_lead_bounds`)."""
     n = q.shape[0]
-    lo = np.empty((4, n))
-    hi = np.empty((4, n))
+    lo = np.empty((5, n))
+    hi = np.empty((5, n))
+    lead = reaction_s / dt
     lb = np.empty(n)
     ub = np.empty(n)
     for i in range(n):
@@ -66,8 +69,17 @@ def joint_bounds(
         jstep = j_max[i] * dt * dt
         hi[3, i] = centre + jstep
         lo[3, i] = centre - jstep
-        lb[i] = max(max(lo[0, i], lo[1, i]), max(lo[2, i], lo[3, i]))
-        ub[i] = min(min(hi[0, i], hi[1, i]), min(hi[2, i], hi[3, i]))
+        low = max(max(lo[0, i], lo[1, i]), max(lo[2, i], lo[3, i]))
+        high = min(min(hi[0, i], hi[1, i]), min(hi[2, i], hi[3, i]))
+        v = qd[i]
+        ahead_up = max(upper_m[i] - q[i] - reaction_s * max(v, 0.0), 0.0)
+        ahead_lo = max(q[i] - lower_m[i] - reaction_s * max(-v, 0.0), 0.0)
+        brake_up = min(ahead_up / dt, math.sqrt(at * at + 2.0 * a * ahead_up) - at)
+        brake_lo = min(ahead_lo / dt, math.sqrt(at * at + 2.0 * a * ahead_lo) - at)
+        hi[4, i] = max((brake_up + lead * v) / (1.0 + lead), low)
+        lo[4, i] = min(-(brake_lo - lead * v) / (1.0 + lead), high)
+        lb[i] = max(low, lo[4, i])
+        ub[i] = min(high, hi[4, i])
     return lo, hi, lb, ub
 
 

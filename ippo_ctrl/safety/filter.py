@@ -403,7 +403,8 @@ class SafetyFilter:
         nearest, pairs = near if near is not None else self.collision.near_set(state.q, cfg.influence_m, True)
         if self.collision.pairs is not self._pairs_seen:  # the obstacles were rebuilt (another count or radius)
             self._pair_tables()
-        # position_bounds, velocity_bounds, acceleration_bounds and jerk_bounds, compiled (see _kernels).
+        # position_bounds, velocity_bounds, acceleration_bounds, jerk_bounds and position_lead_bounds, compiled
+        # (see _kernels).
         lo, hi, lb, ub = kernels.joint_bounds(
             state.q, state.qd, state.qdd, self._upper_m, self._lower_m, lim.velocity, lim.acceleration, lim.jerk,
             cfg.dt_s, self.reaction_s,
@@ -426,7 +427,7 @@ class SafetyFilter:
             G, h, labels, row_group = np.empty((0, robot.nq)), np.empty(0), (), np.empty(0, dtype=np.int64)
             lead = np.zeros(0, dtype=bool)
         return Stack(
-            ("position", "velocity", "acceleration", "jerk"),
+            ("position", "velocity", "acceleration", "jerk", "position lead"),
             lo,
             hi,
             lb,
