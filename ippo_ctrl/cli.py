@@ -14,7 +14,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ippo_ctrl.exceptions import IppoCtrlError
+from ippo_ctrl.exceptions import ConfigurationError, IppoCtrlError
+
+#: The evaluation protocol's first seed (``ippo_ctrl.rl.evaluate.EVAL_SEED_BASE``; kept here so that ``--help``
+#: does not import numpy; ``tests/test_cli.py`` checks they agree).
+EVAL_SEED_BASE = 2**31 + 12_345
 
 
 def _positive_int(text: str) -> int:
@@ -97,7 +101,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
     path = Path(args.policy)
     policy = Policy.load(path) if (path / "config.json").is_file() else Policy.from_pretrained(args.policy)
-    config = EvalConfig(episodes=args.episodes, env_kwargs=_env_kwargs(args))
+    if args.seed < 2**31:
+        raise ConfigurationError(f"--seed must be >= 2**31 (training resets use the seeds below). Got: {args.seed}")
+    config = EvalConfig(episodes=args.episodes, env_kwargs=_env_kwargs(args), seed=args.seed)
     out = args.out or (path if path.is_dir() else Path("runs/eval") / args.policy)
     result = evaluate(policy, config, out=out, plot_name=args.policy if args.plot else None)
     fe = result["final_error_mm"]
@@ -231,6 +237,13 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--mode", choices=["physics", "kinematic"], default=None, help="env mode (default: as trained)")
     ev.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE", help="override an env setting")
     ev.add_argument("--out", type=Path, default=None, help="output folder (default: the policy folder)")
+    ev.add_argument(
+        "--seed",
+        type=int,
+        default=EVAL_SEED_BASE,
+        help=f"first episode's seed (default {EVAL_SEED_BASE}, the protocol's); >= 2**31. To choose among a "
+        "run's snapshots, validate on another range (e.g. 2147600000) and keep the protocol's for the final score",
+    )
     ev.add_argument("--plot", action="store_true", help="also write eval.png")
     ev.set_defaults(func=_cmd_eval)
 

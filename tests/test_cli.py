@@ -64,3 +64,18 @@ def test_train_then_eval_from_the_command_line(tmp_path: Path, capsys: pytest.Ca
     assert result["episodes"] == 3 and len(result["thresholds"]) == 20
     assert (run / "policy" / "eval.png").is_file()
     assert main(["eval", "--policy", "no_such_policy"]) == 2  # a clear error, not a traceback
+    # The snapshot of the last checkpoint is the exported policy; validation seeds are a flag away.
+    snapshot = run / "snapshots" / "0000002048"
+    assert (snapshot / "config.json").is_file() and (snapshot / "weights.npz").is_file()
+    validation = tmp_path / "validation"
+    args = ["eval", "--policy", str(snapshot), "--episodes", "2", "--seed", "2147600000", "--out", str(validation)]
+    assert main(args) == 0
+    assert json.loads((validation / "eval.json").read_text())["seeds"] == [2147600000, 2147600001]
+    assert main(["eval", "--policy", str(snapshot), "--seed", "5"]) == 2  # a training seed: refused
+
+
+def test_cli_seed_base_is_the_protocols() -> None:
+    from ippo_ctrl import cli
+    from ippo_ctrl.rl.evaluate import EVAL_SEED_BASE
+
+    assert cli.EVAL_SEED_BASE == EVAL_SEED_BASE

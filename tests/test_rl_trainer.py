@@ -94,6 +94,21 @@ def test_killed_and_resumed_run_ends_with_the_same_parameters(tmp_path: Path) ->
         assert torch.equal(a[key], b[key]), key
     steps = [json.loads(line)["step"] for line in (killed / "metrics.jsonl").read_text().splitlines()]
     assert steps == sorted(set(steps))  # no update logged twice
+    # Every checkpoint left its policy snapshot, the same in both runs; the last is the exported policy.
+    snaps = sorted(p.name for p in (straight / "snapshots").iterdir())
+    assert snaps == sorted(p.name for p in (killed / "snapshots").iterdir()) and len(snaps) >= 2
+    for name in snaps:
+        a_w, b_w = (
+            np.load(straight / "snapshots" / name / "weights.npz"),
+            np.load(killed / "snapshots" / name / "weights.npz"),
+        )
+        assert all(np.array_equal(a_w[k], b_w[k]) for k in a_w.files), name
+        assert json.loads((straight / "snapshots" / name / "config.json").read_text())["steps"] == int(name)
+    final, last = (
+        np.load(straight / "policy" / "weights.npz"),
+        np.load(straight / "snapshots" / snaps[-1] / "weights.npz"),
+    )
+    assert all(np.array_equal(final[k], last[k]) for k in final.files)
 
 
 def test_resume_guards(tmp_path: Path) -> None:

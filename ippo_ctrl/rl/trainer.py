@@ -16,7 +16,10 @@ Checkpoints. Every ``checkpoint_every`` env steps (at the end of an update) the 
 optimisers, normaliser statistics and RNG states, then resets every env with seeds derived from the run seed
 and the checkpoint index. A run resumed from a checkpoint therefore continues exactly as the uninterrupted
 run does (``tests/test_rl_trainer.py`` kills one and compares the final weights). The cost is one early
-truncation per env per checkpoint.
+truncation per env per checkpoint. Each checkpoint also exports the deployable policy of that moment to
+``snapshots/<steps>/`` (about 0.3 MB for 2 x 256): a run's best policy need not be its last (a 6e6-step
+reach run here was best near 2.3e6 steps), and ``ippo-ctrl eval --seed`` on a validation range picks it
+without touching the protocol's seeds.
 """
 
 from __future__ import annotations
@@ -37,11 +40,14 @@ import torch
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.rl import aep, feedback
 from ippo_ctrl.rl.config import TrainConfig
+from ippo_ctrl.rl.export import export_policy
 from ippo_ctrl.rl.gae import gae
 from ippo_ctrl.rl.networks import Actor, Critic
 from ippo_ctrl.rl.normalization import ObservationNormalizer, RewardScaler
 
 CHECKPOINT = "checkpoint.pt"
+#: Folder of the deployable policy at every checkpoint, ``<out>/snapshots/<env steps, 10 digits>/``.
+SNAPSHOTS = "snapshots"
 
 
 @dataclass(frozen=True)
@@ -275,6 +281,7 @@ class Trainer:
                 boundary = self.global_step // cfg.checkpoint_every
                 if boundary > self.checkpoint_index or self.global_step >= cfg.total_steps:
                     self.checkpoint_index = max(boundary, self.checkpoint_index)
+                    export_policy(self, self.out_dir / SNAPSHOTS / f"{self.global_step:010d}")
                     self._save_checkpoint()
                     if self.global_step < cfg.total_steps:
                         obs, _ = self.envs.reset(seed=_reset_seeds(cfg.seed, self.checkpoint_index, N))
@@ -287,8 +294,6 @@ class Trainer:
 
         wall = self.wall_time_before_s + (time.perf_counter() - self._start)
         self._write_csv(metrics_path)
-        from ippo_ctrl.rl.export import export_policy
-
         export_policy(self, self.out_dir / "policy")
         last = self._recent()
         return TrainResult(
