@@ -34,6 +34,11 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=500)
     parser.add_argument("--eval-mode", nargs="+", default=["kinematic", "physics"], help="env modes to evaluate in")
     parser.add_argument("--notes", default="", help="extra text for the card (reward, deviations from the paper)")
+    parser.add_argument(
+        "--snapshot",
+        default=None,
+        help="ship the run's snapshots/<STEPS>/ instead of its final policy/ (say in --notes how it was chosen)",
+    )
     args = parser.parse_args()
 
     record = json.loads((args.run / "train_result.json").read_text())
@@ -41,8 +46,9 @@ def main() -> None:
     if dest.exists():
         shutil.rmtree(dest)
     dest.mkdir(parents=True)
+    source = args.run / "snapshots" / args.snapshot if args.snapshot else args.run / "policy"
     for name in ("weights.npz", "config.json"):
-        shutil.copy2(args.run / "policy" / name, dest / name)
+        shutil.copy2(source / name, dest / name)
     for name in ("metrics.csv", "train_result.json"):
         shutil.copy2(args.run / name, dest / name)
 
@@ -75,6 +81,9 @@ def main() -> None:
         f"(linear decay {cfg['anneal_lr']}); entropy {cfg['ent_coef']}; initial log-std {cfg['log_std_init']}",
         "- full config: `train_result.json`; learning curve: `metrics.csv`",
     ]
+    if args.snapshot:
+        shipped_steps = json.loads((dest / "config.json").read_text())["steps"]
+        lines.append(f"- shipped: the run's snapshot at {shipped_steps:,} of its {record['steps']:,} steps")
     if args.notes:
         lines += ["", "## Notes", "", args.notes]
     for mode, (result, cmd) in results.items():
