@@ -14,11 +14,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ippo_ctrl.exceptions import ConfigurationError, IppoCtrlError
-
-#: The evaluation protocol's first seed (``ippo_ctrl.rl.evaluate.EVAL_SEED_BASE``; kept here so that ``--help``
-#: does not import numpy; ``tests/test_cli.py`` checks they agree).
-EVAL_SEED_BASE = 2**31 + 12_345
+from ippo_ctrl.exceptions import IppoCtrlError
+from ippo_ctrl.rl.evaluate import EVAL_SEED_BASE
 
 
 def _positive_int(text: str) -> int:
@@ -101,8 +98,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
     path = Path(args.policy)
     policy = Policy.load(path) if (path / "config.json").is_file() else Policy.from_pretrained(args.policy)
-    if args.seed < 2**31:
-        raise ConfigurationError(f"--seed must be >= 2**31 (training resets use the seeds below). Got: {args.seed}")
     config = EvalConfig(episodes=args.episodes, env_kwargs=_env_kwargs(args), seed=args.seed)
     out = args.out or (path if path.is_dir() else Path("runs/eval") / args.policy)
     result = evaluate(policy, config, out=out, plot_name=args.policy if args.plot else None)

@@ -72,10 +72,3 @@ def test_train_then_eval_from_the_command_line(tmp_path: Path, capsys: pytest.Ca
     assert main(args) == 0
     assert json.loads((validation / "eval.json").read_text())["seeds"] == [2147600000, 2147600001]
     assert main(["eval", "--policy", str(snapshot), "--seed", "5"]) == 2  # a training seed: refused
-
-
-def test_cli_seed_base_is_the_protocols() -> None:
-    from ippo_ctrl import cli
-    from ippo_ctrl.rl.evaluate import EVAL_SEED_BASE
-
-    assert cli.EVAL_SEED_BASE == EVAL_SEED_BASE

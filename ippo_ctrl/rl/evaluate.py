@@ -28,8 +28,10 @@ from ippo_ctrl.exceptions import ConfigurationError
 
 #: The paper's 20 thresholds [mm]: 5, 10, ..., 100.
 THRESHOLDS_MM = tuple(float(t) for t in np.linspace(5.0, 100.0, 20))
-#: First evaluation seed. Training resets use seeds below 2**31 (``ippo_ctrl.rl.trainer._reset_seeds``).
-EVAL_SEED_BASE = 2**31 + 12_345
+#: Training resets use the seeds below this (``ippo_ctrl.rl.trainer._reset_seeds``); evaluation the ones from it.
+TRAINING_SEEDS_END = 2**31
+#: First evaluation seed of the protocol.
+EVAL_SEED_BASE = TRAINING_SEEDS_END + 12_345
 
 
 class Evaluable(Protocol):
@@ -49,7 +51,8 @@ class EvalConfig:
     Attributes:
         episodes: Episodes (targets) scored against every threshold; >= 100 as the paper asks.
         thresholds_mm: Success thresholds [mm].
-        seed: Seed of the first episode; episode k uses ``seed + k``.
+        seed: Seed of the first episode; episode k uses ``seed + k``; >= :data:`TRAINING_SEEDS_END` (never a
+            training seed). Another range than the default validates, e.g. to choose among a run's snapshots.
         env_id: Gymnasium id; default: the one the policy was trained on.
         env_kwargs: Overrides of the policy's env settings (e.g. ``{"mode": "physics"}``).
     """
@@ -63,6 +66,11 @@ class EvalConfig:
     def __post_init__(self) -> None:
         if self.episodes < 1:
             raise ConfigurationError(f"EvalConfig.episodes must be >= 1. Got: {self.episodes}")
+        if self.seed < TRAINING_SEEDS_END:
+            raise ConfigurationError(
+                f"EvalConfig.seed must be >= {TRAINING_SEEDS_END} (training resets use the seeds below). "
+                f"Got: {self.seed}"
+            )
         if not self.thresholds_mm or min(self.thresholds_mm) <= 0:
             raise ConfigurationError(f"EvalConfig.thresholds_mm must be positive. Got: {self.thresholds_mm}")
 

@@ -40,6 +40,7 @@ import torch
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.rl import aep, feedback
 from ippo_ctrl.rl.config import TrainConfig
+from ippo_ctrl.rl.evaluate import TRAINING_SEEDS_END
 from ippo_ctrl.rl.export import export_policy
 from ippo_ctrl.rl.gae import gae
 from ippo_ctrl.rl.networks import Actor, Critic
@@ -64,8 +65,9 @@ class TrainResult:
 
 
 def _reset_seeds(seed: int, checkpoint_index: int, num_envs: int) -> list[int]:
-    """Env seeds after checkpoint ``checkpoint_index`` (0 = start); never the evaluation seeds (>= 2**31)."""
-    base = (seed * 1_000_003 + checkpoint_index * 10_007) % (2**31 - num_envs)
+    """Env seeds after checkpoint ``checkpoint_index`` (0 = start); never the evaluation seeds
+    (>= ``TRAINING_SEEDS_END``)."""
+    base = (seed * 1_000_003 + checkpoint_index * 10_007) % (TRAINING_SEEDS_END - num_envs)
     return [base + i for i in range(num_envs)]
 
 

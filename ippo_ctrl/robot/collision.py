@@ -374,37 +374,28 @@ class CollisionModel:
         return np.array(self._obstacle_distances(self.robot.check_q(q)))
 
     def _obstacle_distances(self, q: np.ndarray) -> list[float]:
-        # The hot path of every env step and control cycle: one Pinocchio call per obstacle does the work
-        # (the first also runs FK), one result is read per obstacle.
+        return [result.min_distance for result in self._nearest_to_obstacles(q)]
+
+    def _obstacle_witnesses(self, q: np.ndarray) -> tuple[list[float], list[np.ndarray]]:
+        """:meth:`_obstacle_distances` and, per obstacle, the point of the five links nearest to it [m]."""
+        results = self._nearest_to_obstacles(q)
+        return [r.min_distance for r in results], [r.getNearestPoint1() for r in results]
+
+    def _nearest_to_obstacles(self, q: np.ndarray) -> list[coal.DistanceResult]:
+        """Per obstacle, Coal's result for its nearest (feature link, obstacle) pair at ``q`` (live views,
+        valid until the next query). The hot path of every env step and control cycle: one Pinocchio call
+        per obstacle does the work (the first also runs FK into the robot's ``data``)."""
         model, data, gm = self.robot.model, self.robot.data, self.geometry_model
         if not self._feature_data:
             pin.forwardKinematics(model, data, q)
             return []
         first, *rest = self._feature_data
         results = self._feature_results
-        out = [results[0][pin.computeDistances(model, data, gm, first, q)].min_distance]
+        out = [results[0][pin.computeDistances(model, data, gm, first, q)]]
         for k, gd in enumerate(rest, start=1):
             pin.updateGeometryPlacements(model, data, gm, gd)
-            out.append(results[k][pin.computeDistances(gm, gd)].min_distance)
+            out.append(results[k][pin.computeDistances(gm, gd)])
         return out
-
-    def _obstacle_witnesses(self, q: np.ndarray) -> tuple[list[float], list[np.ndarray]]:
-        """:meth:`_obstacle_distances` and, per obstacle, the point of the five links nearest to it [m]."""
-        model, data, gm = self.robot.model, self.robot.data, self.geometry_model
-        if not self._feature_data:
-            pin.forwardKinematics(model, data, q)
-            return [], []
-        distances, points = [], []
-        for k, gd in enumerate(self._feature_data):
-            if k == 0:
-                nearest = pin.computeDistances(model, data, gm, gd, q)
-            else:
-                pin.updateGeometryPlacements(model, data, gm, gd)
-                nearest = pin.computeDistances(gm, gd)
-            result = self._feature_results[k][nearest]
-            distances.append(result.min_distance)
-            points.append(result.getNearestPoint1())
-        return distances, points
 
     def all_distances(self, q: object) -> Distances:
         """Every pair's signed distance, witness points and normal at ``q`` [rad] (see :class:`Distances`)."""

@@ -30,6 +30,13 @@ def _ramp_room(gap: float, w: float) -> float:
 
 
 @njit(cache=True)
+def _room_speed(room: float, a: float, at: float, dt: float) -> float:
+    """The largest speed toward a limit ``room >= 0`` away [rad/s]: inside it after one cycle, and able to stop
+    in it braking at ``a`` after the reaction ``at / a`` (:func:`~ippo_ctrl.safety.constraint.braking_speed`)."""
+    return min(room / dt, math.sqrt(at * at + 2.0 * a * room) - at)
+
+
+@njit(cache=True)
 def joint_bounds(
     q: np.ndarray,
     qd: np.ndarray,
@@ -57,8 +64,8 @@ def joint_bounds(
         at = a * reaction_s
         room_up = max(upper_m[i] - q[i], 0.0)
         room_lo = max(q[i] - lower_m[i], 0.0)
-        hi[0, i] = min(room_up / dt, math.sqrt(at * at + 2.0 * a * room_up) - at)
-        lo[0, i] = -min(room_lo / dt, math.sqrt(at * at + 2.0 * a * room_lo) - at)
+        hi[0, i] = _room_speed(room_up, a, at, dt)
+        lo[0, i] = -_room_speed(room_lo, a, at, dt)
         v = v_max[i]
         hi[1, i] = qd[i] + _ramp_room(v - qd[i], j_max[i] * dt * dt)
         lo[1, i] = qd[i] - _ramp_room(v + qd[i], j_max[i] * dt * dt)
@@ -71,13 +78,11 @@ def joint_bounds(
         lo[3, i] = centre - jstep
         low = max(max(lo[0, i], lo[1, i]), max(lo[2, i], lo[3, i]))
         high = min(min(hi[0, i], hi[1, i]), min(hi[2, i], hi[3, i]))
-        v = qd[i]
-        ahead_up = max(upper_m[i] - q[i] - reaction_s * max(v, 0.0), 0.0)
-        ahead_lo = max(q[i] - lower_m[i] - reaction_s * max(-v, 0.0), 0.0)
-        brake_up = min(ahead_up / dt, math.sqrt(at * at + 2.0 * a * ahead_up) - at)
-        brake_lo = min(ahead_lo / dt, math.sqrt(at * at + 2.0 * a * ahead_lo) - at)
-        hi[4, i] = max((brake_up + lead * v) / (1.0 + lead), low)
-        lo[4, i] = min(-(brake_lo - lead * v) / (1.0 + lead), high)
+        # the position lead: today's speed t_l ahead against the braking speed at the room left then
+        ahead_up = max(room_up - reaction_s * max(qd[i], 0.0), 0.0)
+        ahead_lo = max(room_lo - reaction_s * max(-qd[i], 0.0), 0.0)
+        hi[4, i] = max((_room_speed(ahead_up, a, at, dt) + lead * qd[i]) / (1.0 + lead), low)
+        lo[4, i] = min(-(_room_speed(ahead_lo, a, at, dt) - lead * qd[i]) / (1.0 + lead), high)
         lb[i] = max(low, lo[4, i])
         ub[i] = min(high, hi[4, i])
     return lo, hi, lb, ub
