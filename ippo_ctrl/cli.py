@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from ippo_ctrl.exceptions import IppoCtrlError
-from ippo_ctrl.rl.evaluate import EVAL_SEED_BASE
+from ippo_ctrl.rl.evaluate import EVAL_SEED_BASE, VALIDATION_SEED_BASE
 
 
 def _positive_int(text: str) -> int:
@@ -116,6 +116,37 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_select(args: argparse.Namespace) -> int:
+    from ippo_ctrl.rl.evaluate import EvalConfig, rank_snapshots
+
+    config = EvalConfig(episodes=args.episodes, seed=args.seed, env_kwargs=_env_kwargs(args))
+    at = f"{args.threshold:g} mm"
+    print(f"{'policy':>20}  {'success at ' + at:>18}  {'at 10 mm':>8}  {'collisions':>10}  {'mean error':>10}")
+
+    def report(row: dict[str, Any]) -> None:
+        print(
+            f"{row['name']:>20}  {100 * row['success_at_threshold']:>17.1f}%  {100 * row['success_at_10mm']:>7.1f}%  "
+            f"{100 * row['collision_rate']:>9.1f}%  {row['final_error_mean_mm']:>7.1f} mm",
+            flush=True,
+        )
+
+    rows = rank_snapshots(args.run, config, args.threshold, on_result=report)
+    out = args.run / "selection.json"
+    record = {
+        "command": args.command_line,
+        "seeds": [config.seed, config.seed + config.episodes - 1],
+        "env_kwargs": config.env_kwargs,
+        "threshold_mm": args.threshold,
+        "ranked": rows,
+    }
+    out.write_text(json.dumps(record, indent=2) + "\n")
+    best = rows[0]
+    print(f"best: {best['name']} ({100 * best['success_at_threshold']:.1f} % within {at}); wrote {out}")
+    if best["name"].startswith("snapshots/"):
+        print(f"ship it: python scripts/ship_policy.py {args.run} NAME --snapshot {Path(best['name']).name}")
+    return 0
+
+
 def _positive_float(text: str) -> float:
     value = float(text)
     if not value > 0 or value == float("inf"):
@@ -170,6 +201,12 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         for path in report.write_report(data, grid.figures):
             print(f"wrote {path}")
     return 1 if data["failures"] else 0
+
+
+def _env_overrides(parser: argparse.ArgumentParser) -> None:
+    """``--mode`` and ``--env-set``, for the commands that run a trained policy in its env."""
+    parser.add_argument("--mode", choices=["physics", "kinematic"], default=None, help="env mode (default: as trained)")
+    parser.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE", help="override an env setting")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -229,8 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--policy", required=True, help="shipped name (ur5e_reach, ...) or a policy folder")
     ev.add_argument("--episodes", type=_positive_int, default=500, help="episodes, each scored at all thresholds")
-    ev.add_argument("--mode", choices=["physics", "kinematic"], default=None, help="env mode (default: as trained)")
-    ev.add_argument("--env-set", action="append", default=[], metavar="KEY=VALUE", help="override an env setting")
+    _env_overrides(ev)
     ev.add_argument("--out", type=Path, default=None, help="output folder (default: the policy folder)")
     ev.add_argument(
         "--seed",
@@ -241,6 +277,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--plot", action="store_true", help="also write eval.png")
     ev.set_defaults(func=_cmd_eval)
+
+    select = sub.add_parser(
+        "select",
+        help="score every snapshot of a training run on validation seeds, best first (writes RUN/selection.json)",
+        description="Choose among a run's checkpoints: each snapshots/<steps>/ policy (and policy/) is scored on "
+        "seeded episodes that are neither training nor protocol seeds, ranked by success at --threshold "
+        "(a collision is a failure), then collisions, then mean final error. Score the chosen one on the "
+        "protocol's seeds afterwards (ippo-ctrl eval, or scripts/ship_policy.py --snapshot).",
+    )
+    select.add_argument("run", type=Path, help="training run folder (the --out of ippo-ctrl train)")
+    select.add_argument("--episodes", type=_positive_int, default=500, help="episodes per policy (default 500)")
+    select.add_argument("--threshold", type=_positive_float, default=50.0, help="ranking threshold [mm] (50)")
+    select.add_argument(
+        "--seed",
+        type=int,
+        default=VALIDATION_SEED_BASE,
+        help=f"first episode's seed (default {VALIDATION_SEED_BASE}); must not overlap the protocol's seeds",
+    )
+    _env_overrides(select)
+    select.set_defaults(func=_cmd_select)
 
     sweep = sub.add_parser(
         "sweep",

@@ -84,6 +84,15 @@ def main() -> None:
     if args.snapshot:
         shipped_steps = json.loads((dest / "config.json").read_text())["steps"]
         lines.append(f"- shipped: the run's snapshot at {shipped_steps:,} of its {record['steps']:,} steps")
+        selection = args.run / "selection.json"
+        if selection.is_file():  # written by `ippo-ctrl select RUN`
+            shutil.copy2(selection, dest / "selection.json")
+            chosen = json.loads(selection.read_text())
+            rank = [row["name"] for row in chosen["ranked"]].index(f"snapshots/{args.snapshot}") + 1
+            lines.append(
+                f"- chosen by `{chosen['command']}`: rank {rank} of {len(chosen['ranked'])} on validation seeds "
+                f"{chosen['seeds'][0]}-{chosen['seeds'][1]} (`selection.json`)"
+            )
     if args.notes:
         lines += ["", "## Notes", "", args.notes]
     for mode, (result, cmd) in results.items():

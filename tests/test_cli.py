@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from ippo_ctrl.cli import main
+from ippo_ctrl.rl.evaluate import EVAL_SEED_BASE, VALIDATION_SEED_BASE, success_at
 
 
 def test_demo_writes_table_json_and_figure(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -72,3 +73,32 @@ def test_train_then_eval_from_the_command_line(tmp_path: Path, capsys: pytest.Ca
     assert main(args) == 0
     assert json.loads((validation / "eval.json").read_text())["seeds"] == [2147600000, 2147600001]
     assert main(["eval", "--policy", str(snapshot), "--seed", "5"]) == 2  # a training seed: refused
+
+
+def test_select_ranks_a_runs_snapshots_on_validation_seeds(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run = tmp_path / "run"
+    args = ["train", "--mode", "kinematic", "--steps", "2048", "--workers", "1", "--num-envs", "8", "--seed", "2"]
+    args += ["--set", "rollout_steps=64", "--set", "minibatch_size=256", "--set", "checkpoint_every=1024"]
+    assert main([*args, "--out", str(run), "--no-progress"]) == 0
+    assert main(["select", str(run), "--episodes", "3", "--threshold", "100"]) == 0
+    assert "best: " in capsys.readouterr().out
+    record = json.loads((run / "selection.json").read_text())
+    assert sorted(r["name"] for r in record["ranked"]) == ["policy", "snapshots/0000001024", "snapshots/0000002048"]
+    assert record["seeds"] == [VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + 2]
+    keys = [(-r["success_at_threshold"], r["collision_rate"], r["final_error_mean_mm"]) for r in record["ranked"]]
+    assert keys == sorted(keys)
+    # Each row is what `ippo-ctrl eval` gives that policy on the same seeds.
+    for row in record["ranked"]:
+        out = tmp_path / "check" / row["name"]
+        args = ["eval", "--policy", row["path"], "--episodes", "3", "--seed", str(VALIDATION_SEED_BASE)]
+        assert main([*args, "--out", str(out)]) == 0
+        result = json.loads((out / "eval.json").read_text())
+        assert success_at(result, 100.0) == row["success_at_threshold"]
+        assert success_at(result, 10.0) == row["success_at_10mm"]
+        assert result["collision_rate"] == row["collision_rate"]
+        assert result["final_error_mm"]["mean"] == pytest.approx(row["final_error_mean_mm"], rel=1e-12)
+    # Choosing on the protocol's seeds is refused, and so is a folder without snapshots, each with a clear error.
+    assert main(["select", str(run), "--seed", str(EVAL_SEED_BASE + 100)]) == 2
+    assert "overlap the protocol's" in capsys.readouterr().err
+    assert main(["select", str(tmp_path / "check")]) == 2
+    assert "no snapshots" in capsys.readouterr().err

@@ -15,9 +15,11 @@ median, and the collision rate.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -32,6 +34,11 @@ THRESHOLDS_MM = tuple(float(t) for t in np.linspace(5.0, 100.0, 20))
 TRAINING_SEEDS_END = 2**31
 #: First evaluation seed of the protocol.
 EVAL_SEED_BASE = TRAINING_SEEDS_END + 12_345
+#: Episodes of the protocol's evaluation (its seeds: ``EVAL_SEED_BASE`` and the next ``PROTOCOL_EPISODES - 1``).
+PROTOCOL_EPISODES = 500
+#: First seed of the validation range on which :func:`rank_snapshots` chooses among a run's snapshots: neither
+#: training nor protocol seeds, so the policy finally scored on the protocol's seeds was not chosen on them.
+VALIDATION_SEED_BASE = 2_147_600_000
 
 
 class Evaluable(Protocol):
@@ -57,7 +64,7 @@ class EvalConfig:
         env_kwargs: Overrides of the policy's env settings (e.g. ``{"mode": "physics"}``).
     """
 
-    episodes: int = 500
+    episodes: int = PROTOCOL_EPISODES
     thresholds_mm: tuple[float, ...] = THRESHOLDS_MM
     seed: int = EVAL_SEED_BASE
     env_id: str | None = None
@@ -207,3 +214,52 @@ def evaluate(
         if plot_name is not None:
             plot(result, episodes, out / "eval.png", plot_name)
     return result
+
+
+def rank_snapshots(
+    run: Path,
+    config: EvalConfig = EvalConfig(seed=VALIDATION_SEED_BASE),
+    threshold_mm: float = 50.0,
+    on_result: Callable[[dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Score every snapshot of a training run (``run/snapshots/*``, and ``run/policy`` if there) with ``config``.
+
+    Returns one row per policy, best first: higher success at ``threshold_mm`` (where a collision before the
+    threshold is a failure), then fewer collisions, then a lower mean final error. Each row holds ``name``
+    (``snapshots/<steps>`` or ``policy``), ``path``, ``steps``, ``success_at_threshold``, ``success_at_10mm``,
+    ``collision_rate`` and ``final_error_mean_mm``. ``on_result`` is called with each row as it is scored (a
+    progress report). ``config``'s seeds must not overlap the protocol's (the default validates on
+    :data:`VALIDATION_SEED_BASE` onward): the chosen policy is then scored once on the protocol's seeds.
+    """
+    from ippo_ctrl.rl.policy import Policy
+
+    protocol = range(EVAL_SEED_BASE, EVAL_SEED_BASE + PROTOCOL_EPISODES)
+    seeds = range(config.seed, config.seed + config.episodes)
+    if seeds.start < protocol.stop and protocol.start < seeds.stop:
+        raise ConfigurationError(
+            f"validation seeds {seeds.start}-{seeds.stop - 1} overlap the protocol's "
+            f"{protocol.start}-{protocol.stop - 1}: choose on other seeds (e.g. from {VALIDATION_SEED_BASE})"
+        )
+    folders = sorted((run / "snapshots").glob("*/config.json")) + sorted(run.glob("policy/config.json"))
+    if not folders:
+        raise ConfigurationError(f"no snapshots in {run} (expected {run}/snapshots/<steps>/config.json)")
+    thresholds = tuple(sorted({*config.thresholds_mm, float(threshold_mm), 10.0}))
+    config = dataclasses.replace(config, thresholds_mm=thresholds)
+    rows = []
+    for config_file in folders:
+        folder = config_file.parent
+        policy = Policy.load(folder)
+        result = score(run_episodes(policy, config), thresholds)
+        row = {
+            "name": str(folder.relative_to(run)),
+            "path": str(folder),
+            "steps": int(policy.meta.get("steps", -1)),
+            "success_at_threshold": success_at(result, threshold_mm),
+            "success_at_10mm": success_at(result, 10.0),
+            "collision_rate": result["collision_rate"],
+            "final_error_mean_mm": result["final_error_mm"]["mean"],
+        }
+        rows.append(row)
+        if on_result is not None:
+            on_result(row)
+    return sorted(rows, key=lambda r: (-r["success_at_threshold"], r["collision_rate"], r["final_error_mean_mm"]))
