@@ -130,13 +130,14 @@ def _cmd_select(args: argparse.Namespace) -> int:
             flush=True,
         )
 
-    rows = rank_snapshots(args.run, config, args.threshold, on_result=report)
+    rows = rank_snapshots(args.run, config, args.threshold, on_result=report, min_steps=args.min_steps)
     out = args.run / "selection.json"
     record = {
         "command": args.command_line,
         "seeds": [config.seed, config.seed + config.episodes - 1],
         "env_kwargs": config.env_kwargs,
         "threshold_mm": args.threshold,
+        "min_steps": args.min_steps,
         "ranked": rows,
     }
     out.write_text(json.dumps(record, indent=2) + "\n")
@@ -289,6 +290,13 @@ def build_parser() -> argparse.ArgumentParser:
     select.add_argument("run", type=Path, help="training run folder (the --out of ippo-ctrl train)")
     select.add_argument("--episodes", type=_positive_int, default=500, help="episodes per policy (default 500)")
     select.add_argument("--threshold", type=_positive_float, default=50.0, help="ranking threshold [mm] (50)")
+    select.add_argument(
+        "--min-steps",
+        dest="min_steps",
+        type=_steps,
+        default=0,
+        help="leave out snapshots trained for fewer env steps, e.g. 1e6 (the paper's budget; default 0)",
+    )
     select.add_argument(
         "--seed",
         type=int,

@@ -97,6 +97,13 @@ def test_select_ranks_a_runs_snapshots_on_validation_seeds(tmp_path: Path, capsy
         assert success_at(result, 10.0) == row["success_at_10mm"]
         assert result["collision_rate"] == row["collision_rate"]
         assert result["final_error_mm"]["mean"] == pytest.approx(row["final_error_mean_mm"], rel=1e-12)
+    # --min-steps leaves out the snapshots trained for less.
+    assert main(["select", str(run), "--episodes", "2", "--min-steps", "1500"]) == 0
+    kept = json.loads((run / "selection.json").read_text())
+    assert sorted(r["name"] for r in kept["ranked"]) == ["policy", "snapshots/0000002048"]
+    assert kept["min_steps"] == 1500
+    assert main(["select", str(run), "--min-steps", "1e4"]) == 2
+    assert "no snapshot" in capsys.readouterr().err
     # Choosing on the protocol's seeds is refused, and so is a folder without snapshots, each with a clear error.
     assert main(["select", str(run), "--seed", str(EVAL_SEED_BASE + 100)]) == 2
     assert "overlap the protocol's" in capsys.readouterr().err

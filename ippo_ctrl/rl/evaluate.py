@@ -221,6 +221,7 @@ def rank_snapshots(
     config: EvalConfig = EvalConfig(seed=VALIDATION_SEED_BASE),
     threshold_mm: float = 50.0,
     on_result: Callable[[dict[str, Any]], None] | None = None,
+    min_steps: int = 0,
 ) -> list[dict[str, Any]]:
     """Score every snapshot of a training run (``run/snapshots/*``, and ``run/policy`` if there) with ``config``.
 
@@ -228,7 +229,8 @@ def rank_snapshots(
     threshold is a failure), then fewer collisions, then a lower mean final error. Each row holds ``name``
     (``snapshots/<steps>`` or ``policy``), ``path``, ``steps``, ``success_at_threshold``, ``success_at_10mm``,
     ``collision_rate`` and ``final_error_mean_mm``. ``on_result`` is called with each row as it is scored (a
-    progress report). ``config``'s seeds must not overlap the protocol's (the default validates on
+    progress report). Snapshots trained for fewer than ``min_steps`` env steps are left out (e.g. 1e6, the
+    paper's budget). ``config``'s seeds must not overlap the protocol's (the default validates on
     :data:`VALIDATION_SEED_BASE` onward): the chosen policy is then scored once on the protocol's seeds.
     """
     from ippo_ctrl.rl.policy import Policy
@@ -243,6 +245,10 @@ def rank_snapshots(
     folders = sorted((run / "snapshots").glob("*/config.json")) + sorted(run.glob("policy/config.json"))
     if not folders:
         raise ConfigurationError(f"no snapshots in {run} (expected {run}/snapshots/<steps>/config.json)")
+    metas = [json.loads(f.read_text()) for f in folders]
+    folders = [f for f, meta in zip(folders, metas, strict=True) if int(meta.get("steps", 0)) >= min_steps]
+    if not folders:
+        raise ConfigurationError(f"no snapshot in {run} was trained for >= {min_steps} steps")
     thresholds = tuple(sorted({*config.thresholds_mm, float(threshold_mm), 10.0}))
     config = dataclasses.replace(config, thresholds_mm=thresholds)
     rows = []
