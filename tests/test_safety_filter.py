@@ -245,3 +245,27 @@ def test_a_fallback_task_joins_the_objective_only_when_the_request_is_blocked() 
     np.testing.assert_allclose(with_fallback.x, with_task.x, rtol=0, atol=1e-12)
     # The task-weighted solution tracks the TCP velocity better than the plain projection does.
     assert np.linalg.norm(J @ with_task.x - task.velocity) < np.linalg.norm(J @ plain.x - task.velocity)
+
+
+def test_stack_row_layout_follows_its_rows_as_the_pairs_change() -> None:
+    """Each row's label and constraint index, and the lead-row mask, match the rows of every kind, cycle after
+    cycle as pairs enter and leave the influence distance (the layouts are kept per row count)."""
+    robot = RobotModel.from_name("ur5e")
+    q0 = np.array(START_Q)
+    tcp = robot.tcp_position(q0)
+    collision = CollisionModel(robot, [Sphere(tcp + np.array([0.3, 0.0, 0.0]), 0.03)])
+    f = SafetyFilter(robot, collision, robot.limits, SafetyConfig())
+    seen = set()
+    for k in range(60):
+        q = q0 + np.array([0.0, -0.02 * k, 0.025 * k, 0.0, 0.0, 0.0])  # the arm swings down toward the table
+        st = f.stack(MotionState(q, np.zeros(6), np.zeros(6)))
+        expected_labels = tuple(label for label, c in st.rows for _ in range(c.h.shape[0]))
+        assert st.labels == expected_labels
+        np.testing.assert_array_equal(
+            st.row_group, np.repeat(np.arange(len(st.rows)), [c.h.shape[0] for _, c in st.rows])
+        )
+        assert st.lead.shape == (st.G.shape[0],)
+        # The lead row of a pair is its damper row scaled: G_lead = (1 + lead_s / dt) G_damper, lead_s = reaction_s.
+        np.testing.assert_allclose(st.G[st.lead], (1 + f.reaction_s / f.config.dt_s) * st.G[~st.lead], rtol=1e-12)
+        seen.add(tuple((label, c.h.shape[0]) for label, c in st.rows))
+    assert len(seen) >= 3  # the layout changed along the way

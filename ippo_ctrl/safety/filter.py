@@ -296,6 +296,10 @@ def _solve_daqp(qp: QP) -> np.ndarray | None:
     return x if exitflag > 0 else None
 
 
+#: Per stacked distance row: labels, the index of its constraint, the lead-row mask (see ``_row_layout``).
+_RowLayout = tuple[tuple[str, ...], np.ndarray, np.ndarray]
+
+
 class Stack(NamedTuple):
     """Every constraint at one command, stacked as the QP takes them (from :meth:`SafetyFilter.stack`).
 
@@ -389,8 +393,7 @@ class SafetyFilter:
         self._pair_row_clearance = self._pair_clearance + CLEARANCE_BUFFER_M
         self._pair_relative = np.array([p.kind == "self" for p in pairs], dtype=np.bool_)
         self._no_velocity = np.zeros((len(pairs), 3))
-        self._lead_pattern = np.tile(np.array([False, True]), len(pairs))
-        self._lead_pattern.setflags(write=False)
+        self._layouts: dict[tuple[tuple[tuple[str, int], ...], bool], _RowLayout] = {}  # see _row_layout
 
     def stack(self, state: MotionState, relaxed: bool = False, near: tuple[float, NearSet] | None = None) -> Stack:
         """Every constraint at the command ``state`` (:class:`Stack`).
@@ -414,14 +417,7 @@ class SafetyFilter:
         k = pairs.size
         if k:
             G, h, rows = self._distance_rows(pairs, state.qd, relaxed)
-            labels = sum(((label,) * c.G.shape[0] for label, c in rows), ())
-            row_group = np.empty(G.shape[0], dtype=np.int64)
-            end = 0
-            for g, (_, c) in enumerate(rows):
-                row_group[end : end + c.G.shape[0]] = g
-                end += c.G.shape[0]
-            # Damper and lead row per pair, interleaved (or damper rows only).
-            lead = self._lead_pattern[: G.shape[0]] if G.shape[0] == 2 * k else self._lead_pattern[:0]
+            labels, row_group, lead = self._row_layout(rows, G.shape[0] == 2 * k)
             intrusion = self._intrusion(pairs)
         else:
             G, h, labels, row_group = np.empty((0, robot.nq)), np.empty(0), (), np.empty(0, dtype=np.int64)
@@ -442,6 +438,22 @@ class SafetyFilter:
             intrusion,
             pairs,
         )
+
+    def _row_layout(self, rows: tuple[tuple[str, Constraint], ...], with_lead: bool) -> _RowLayout:
+        """Per row of the stacked distance rows: its label, the index of its constraint in ``rows``, and
+        whether it is a lead row (damper and lead row per pair, interleaved). Depends only on how many rows
+        each kind has, so each layout is built once and kept (callers must not write to the arrays)."""
+        counts = tuple((label, c.h.shape[0]) for label, c in rows)
+        key = (counts, with_lead)
+        layout = self._layouts.get(key)
+        if layout is None:
+            labels = tuple(label for label, count in counts for _ in range(count))
+            row_group = np.repeat(np.arange(len(counts), dtype=np.int64), [count for _, count in counts])
+            lead = np.tile(np.array([False, True]), len(labels) // 2) if with_lead else np.zeros(0, dtype=bool)
+            if len(self._layouts) > 4096:  # bounded: the counts per kind are small, but never grow without end
+                self._layouts.clear()
+            layout = self._layouts[key] = (labels, row_group, lead)
+        return layout
 
     def _distance_rows(
         self, near: NearSet, qd: np.ndarray, relaxed: bool
