@@ -653,6 +653,10 @@ class ControlScript:
         """The input register that carries the command code."""
         return f"input_int_register_{self.int_offset}"
 
+    def command(self) -> int:
+        """The command code in the command register now."""
+        return self._in_int(0)
+
     def _in_int(self, k: int) -> int:
         return int(self.sim.inputs.get(f"input_int_register_{k + self.int_offset}", 0))  # type: ignore[call-overload]
 
@@ -1137,7 +1141,13 @@ class URSimulator:
             self._script = script
             self.program_end_reason = ""
             script.start()
-            script.step(self.now())
+            # The first pass over the command register, except over a stopScript (255) left from the program
+            # before: ur-rtde clears the register (command 0) right after that program ended, and a real
+            # controller has that clear long before the new script is compiled; here it comes on the RTDE
+            # socket's thread, which a busy host can let this upload overtake. The clear, when it arrives,
+            # makes the first pass.
+            if script.command() != CMD_STOP_SCRIPT:
+                script.step(self.now())
             self._say(f"program {name} running (register offset {script.int_offset})")
 
     @property

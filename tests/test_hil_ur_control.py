@@ -107,15 +107,20 @@ def arm_at_rest(sim: URSimProcess) -> bool:
     return not np.any(qd)
 
 
-def servo_ramp(control: Any, q0: np.ndarray, first: int, last: int) -> np.ndarray:
-    """Stream ``q0 + RAMP * 0.002 k`` for k in [first, last] at 500 Hz with servoJ; returns the last target."""
-    target = q0
+def servo_ramp(
+    control: Any, q0: np.ndarray, first: int, last: int, sample: Callable[[], Any] | None = None
+) -> tuple[np.ndarray, list[Any]]:
+    """Stream ``q0 + RAMP * 0.002 k`` for k in [first, last] at 500 Hz with servoJ; returns the last target and
+    what ``sample()`` returned after each cycle (nothing without ``sample``)."""
+    target, samples = q0, []
     for k in range(first, last + 1):
         t0 = control.initPeriod()
         target = q0 + RAMP * 0.002 * k
         assert control.servoJ(target.tolist(), 0.5, 0.5, *SERVO) is True, f"servoJ returned False at {k}"
         control.waitPeriod(t0)
-    return target
+        if sample is not None:
+            samples.append(sample())
+    return target, samples
 
 
 RecordingURBackend = recording(URRTDEBackend)
@@ -142,13 +147,20 @@ def test_control_interface_uploads_its_script_and_servoj_moves_the_arm(sim: URSi
         np.testing.assert_allclose(q0, START_Q, atol=1e-12, rtol=0)
 
         # A ramp at RAMP rad/s for 0.4 s: the arm follows it with the servo lag (11 ms here) plus the latency.
-        target = servo_ramp(control, q0, 1, 200)
+        target, _ = servo_ramp(control, q0, 1, 175)
+        target, samples = servo_ramp(control, q0, 176, 200, lambda: (time.monotonic(), receive.getActualQd()))
         lag = target - np.array(receive.getActualQ())
         moving = RAMP != 0
         assert np.all(np.sign(lag[moving]) == np.sign(RAMP[moving])), lag  # behind the target, not ahead
         assert np.all(np.abs(lag) <= np.abs(RAMP) * 0.04 + 1e-9), lag  # under 40 ms of lag
         assert servo_time_constant(SERVO[1], SERVO[2]) == pytest.approx(0.1 / 9.0)
-        np.testing.assert_allclose(receive.getActualQd(), RAMP, atol=0.05, rtol=0)
+        # The measured speed over the ramp's last 25 cycles is the speed at which the targets advanced: RAMP
+        # when the stream keeps 500 Hz, less when a busy host delays servoJ calls (seen with both cores loaded:
+        # 80 % of RAMP), so the check compares with the stream's own rate, and that rate with 500 Hz.
+        times = [t for t, _ in samples]
+        rate = 0.002 * (len(times) - 1) / (times[-1] - times[0])  # target time per wall-clock second
+        assert 0.5 < rate < 1.5, f"servoJ stream at {500 * rate:.0f} Hz"
+        np.testing.assert_allclose(np.median([qd for _, qd in samples], axis=0), RAMP * rate, atol=0.05, rtol=0)
         # Holding the last target: the arm converges on it and comes to rest.
         for _ in range(100):
             t0 = control.initPeriod()
