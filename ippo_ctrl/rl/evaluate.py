@@ -245,21 +245,19 @@ def rank_snapshots(
     folders = sorted((run / "snapshots").glob("*/config.json")) + sorted(run.glob("policy/config.json"))
     if not folders:
         raise ConfigurationError(f"no snapshots in {run} (expected {run}/snapshots/<steps>/config.json)")
-    metas = [json.loads(f.read_text()) for f in folders]
-    folders = [f for f, meta in zip(folders, metas, strict=True) if int(meta.get("steps", 0)) >= min_steps]
-    if not folders:
+    snapshots = [(f.parent, json.loads(f.read_text())) for f in folders]
+    snapshots = [(folder, meta) for folder, meta in snapshots if int(meta.get("steps", 0)) >= min_steps]
+    if not snapshots:
         raise ConfigurationError(f"no snapshot in {run} was trained for >= {min_steps} steps")
     thresholds = tuple(sorted({*config.thresholds_mm, float(threshold_mm), 10.0}))
     config = dataclasses.replace(config, thresholds_mm=thresholds)
     rows = []
-    for config_file in folders:
-        folder = config_file.parent
-        policy = Policy.load(folder)
-        result = score(run_episodes(policy, config), thresholds)
+    for folder, meta in snapshots:
+        result = score(run_episodes(Policy.load(folder), config), thresholds)
         row = {
             "name": str(folder.relative_to(run)),
             "path": str(folder),
-            "steps": int(policy.meta.get("steps", -1)),
+            "steps": int(meta.get("steps", -1)),
             "success_at_threshold": success_at(result, threshold_mm),
             "success_at_10mm": success_at(result, 10.0),
             "collision_rate": result["collision_rate"],
