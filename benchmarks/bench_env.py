@@ -3,22 +3,25 @@
 For each env and mode:
 
 * single: one ``gymnasium.make`` env stepped in this process;
-* vectorised: ``--num-envs`` envs in two processes, this one and one worker (:class:`ippo_ctrl.envs.BatchedVectorEnv`),
-  counted as env steps (``num_envs`` per vector step), and its ratio to single;
+* two independent processes: this process and a helper each step one env at the same time, without talking to
+  each other: what two processes can get on this machine at that moment at all (its two virtual cores do not
+  always give twice one core's speed), measured in the same rounds as the rest;
+* vectorised: for each ``--num-envs-*`` value, that many envs in two processes, this one and one worker
+  (:class:`ippo_ctrl.envs.BatchedVectorEnv`), counted as env steps (``num_envs`` per vector step), and its ratio
+  to single; ``vectorised_2_processes`` repeats the best of them;
 * the same ``BatchedVectorEnv`` with every env in this process (``num_processes=1``), and the two-process
-  ratio to it: what the second process adds to the same envs (many env copies in one process step a little
-  slower than one env alone, which keeps its data in the core's caches);
-* for reference, Gymnasium's ``AsyncVectorEnv`` with two processes (one env each), and two single-env
-  processes running at once without talking to each other: what two processes can get on this machine at
-  all (its two virtual cores do not give twice one core's speed).
+  ratio to it: what the second process adds to the same envs (many env copies in one process step slower
+  than one env alone, which keeps its data in the core's caches);
+* for reference, Gymnasium's ``AsyncVectorEnv`` with two processes (one env each).
 
 Actions are seeded uniform random (delta mode); episodes that end are reset, and resets count in the time,
-as in training. Each figure is the median over ``--repeats`` timed blocks after a warm-up block; single and
-vectorised blocks take turns, and each speed-up is the median of the per-round ratios. Writes
-``benchmarks/results/env.json``. The machine is shared: before each env's measurements the script waits (up
-to ``--wait-quiet`` s) until no other process uses the CPU, and it records any that did around them.
+as in training. Each figure is the median over ``--repeats`` timed blocks after a warm-up block; the blocks
+take turns (short blocks, many rounds: this host's speed swings by up to 1.6x within seconds), and each
+speed-up is the median of the per-round ratios. Writes ``benchmarks/results/env.json``. The machine is
+shared: before each env's measurements the script waits (up to ``--wait-quiet`` s) until no other process
+uses the CPU, and it records any that did around them.
 
-    python benchmarks/bench_env.py            # about a minute
+    python benchmarks/bench_env.py            # about four minutes
 """
 
 from __future__ import annotations
@@ -99,7 +102,8 @@ def wait_until_quiet(max_wait_s: float) -> list[dict[str, Any]]:
     return busy
 
 
-Block = tuple[Callable[[], None], int, Callable[[], None]]  # (run one block, env steps per block, close)
+#: (run one block, env steps per block, close). A block whose run returns a number reports that as its rate.
+Block = tuple[Callable[[], float | None], int, Callable[[], None]]
 
 
 def _stats(rates: list[float], block_steps: int) -> dict[str, Any]:
@@ -125,8 +129,8 @@ def interleaved(
     for _ in range(repeats):
         for name, (run, steps, _) in blocks.items():
             start = time.perf_counter()
-            run()
-            rates[name].append(steps / (time.perf_counter() - start))
+            rate = run()
+            rates[name].append(steps / (time.perf_counter() - start) if rate is None else rate)
     first = next(iter(blocks))
     out = {}
     for name, (_, steps, close) in blocks.items():
@@ -167,31 +171,96 @@ def vector_block(venv: gym.vector.VectorEnv, vector_steps: int, seed: int) -> Bl
     return run, vector_steps * n, venv.close
 
 
-def single(env_id: str, mode: str, steps: int, repeats: int, seed: int) -> dict[str, Any]:
-    """One env alone (used by :func:`two_independent`)."""
-    return interleaved({"single": single_block(env_id, mode, steps, seed)}, repeats)["single"]
-
-
-def _single_in_child(args: tuple[str, str, int, int, int]) -> float:
+def _helper(conn: Any, env_id: str, mode: str, steps: int, seed: int) -> None:
+    """Step a single env one block per request and answer with its rate, until asked to stop (None)."""
     limit_threads()
-    return single(*args)["median_steps_per_s"]
+    run, n, close = single_block(env_id, mode, steps, seed)
+    try:
+        while conn.recv() is not None:
+            start = time.perf_counter()
+            run()
+            conn.send(n / (time.perf_counter() - start))
+    finally:
+        close()
 
 
-def two_independent(env_id: str, mode: str, steps: int, repeats: int, seed: int) -> dict[str, Any]:
-    """Two single-env processes at once, no communication: the most two processes get on this machine."""
+def two_independent_block(env_id: str, mode: str, steps: int, seed: int) -> Block:
+    """A helper process and this one each step their own env for one block at the same time; the rate is the
+    sum of the two."""
     ctx = mp.get_context("forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
-    with ctx.Pool(2) as pool:
-        rates = pool.map(_single_in_child, [(env_id, mode, steps, repeats, seed + i) for i in range(2)])
-    return {"sum_of_medians_steps_per_s": round(sum(rates), 1), "per_process": [round(r, 1) for r in rates]}
+    parent, child = ctx.Pipe()
+    proc = ctx.Process(target=_helper, args=(child, env_id, mode, steps, seed + 1), daemon=True)
+    proc.start()
+    mine, n, close_mine = single_block(env_id, mode, steps, seed)
+
+    def run() -> float:
+        parent.send(True)
+        start = time.perf_counter()
+        mine()
+        rate = n / (time.perf_counter() - start)
+        return rate + float(parent.recv())
+
+    def close() -> None:
+        parent.send(None)
+        proc.join(timeout=10)
+        close_mine()
+
+    return run, 2 * n, close
+
+
+def measure(env_id: str, mode: str, steps: int, counts: list[int], repeats: int, seed: int, with_async: bool) -> dict:
+    """Every figure of one env and mode (see the module docstring), from one interleaved run."""
+    blocks = {
+        "single": single_block(env_id, mode, steps, seed),
+        "two_independent_processes": two_independent_block(env_id, mode, steps, seed),
+    }
+    pairs = {}
+    for n in counts:
+        vector_steps = max(steps // n, 5)
+        blocks[f"vectorised_2_processes_{n}"] = vector_block(
+            BatchedVectorEnv(env_id, n, num_processes=2, env_kwargs={"mode": mode}), vector_steps, seed
+        )
+        blocks[f"vectorised_1_process_{n}"] = vector_block(
+            BatchedVectorEnv(env_id, n, num_processes=1, env_kwargs={"mode": mode}), vector_steps, seed
+        )
+        pairs[f"vectorised_2_processes_{n}"] = f"vectorised_1_process_{n}"
+    if with_async:
+        async_env = gym.vector.AsyncVectorEnv([lambda e=env_id, m=mode: gym.make(e, mode=m) for _ in range(2)])
+        blocks["gymnasium_async_vector_env_2_processes"] = vector_block(async_env, max(steps // 20, 20), seed)
+    raw = interleaved(blocks, repeats, pairs)
+    entry: dict[str, Any] = {"single": raw["single"], "two_independent_processes": raw["two_independent_processes"]}
+    two: dict[str, Any] = {}
+    one: dict[str, Any] = {}
+    for n in counts:
+        two[str(n)] = {**raw[f"vectorised_2_processes_{n}"], "layout": f"this process + 1 worker, {n // 2} envs each"}
+        speedup = two[str(n)].pop(f"speedup_vs_vectorised_1_process_{n}")
+        two[str(n)]["speedup_vs_vectorised_1_process"] = speedup
+        one[str(n)] = {**raw[f"vectorised_1_process_{n}"], "layout": f"all {n} envs in this process"}
+    best = max(two, key=lambda n: two[n]["speedup_vs_single"])
+    entry["vectorised_2_processes"] = {"num_envs": int(best), **two[best]}
+    entry["vectorised_2_processes_by_num_envs"] = two
+    entry["vectorised_1_process_by_num_envs"] = one
+    if with_async:
+        ref = raw["gymnasium_async_vector_env_2_processes"]
+        entry["gymnasium_async_vector_env_2_processes"] = {**ref, "num_envs": 2, "layout": "2 workers, 1 env each"}
+    return entry
+
+
+def _counts(text: str) -> list[int]:
+    counts = [int(x) for x in text.split(",") if x.strip()]
+    if not counts or any(n < 2 or n % 2 for n in counts):
+        raise argparse.ArgumentTypeError(f"expected even env counts >= 2, comma-separated. Got: {text!r}")
+    return counts
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--physics-steps", type=int, default=2000, help="steps per timed block, single env")
-    parser.add_argument("--kinematic-steps", type=int, default=5000, help="steps per timed block, single env")
-    parser.add_argument("--num-envs-physics", type=int, default=32, help="envs in the 2-process vector env")
-    parser.add_argument("--num-envs-kinematic", type=int, default=64, help="envs in the 2-process vector env")
+    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--physics-steps", type=int, default=960, help="steps per timed block, single env")
+    parser.add_argument("--kinematic-steps", type=int, default=3840, help="steps per timed block, single env")
+    parser.add_argument("--num-envs-physics", type=_counts, default=[8, 16, 32], help="env counts of the 2-process "
+                        "vector env, comma-separated")  # fmt: skip
+    parser.add_argument("--num-envs-kinematic", type=_counts, default=[16, 32, 64], help="the same, kinematic mode")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--skip-async", action="store_true", help="leave out Gymnasium's AsyncVectorEnv")
     parser.add_argument("--wait-quiet", type=float, default=600.0, help="wait up to this long [s] for other "
@@ -206,44 +275,22 @@ def main() -> None:
     for env_id in IDS:
         for mode in MODES:
             steps = args.physics_steps if mode == "physics" else args.kinematic_steps
-            num_envs = args.num_envs_physics if mode == "physics" else args.num_envs_kinematic
-            vector_steps = max(steps // num_envs, 10)
+            counts = args.num_envs_physics if mode == "physics" else args.num_envs_kinematic
             name = f"{env_id.split('/')[1]} {mode}"
             busy_before = wait_until_quiet(args.wait_quiet)
-            blocks = {
-                "single": single_block(env_id, mode, steps, args.seed),
-                "vectorised_2_processes": vector_block(
-                    BatchedVectorEnv(env_id, num_envs, num_processes=2, env_kwargs={"mode": mode}),
-                    vector_steps,
-                    args.seed,
-                ),
-                "vectorised_1_process": vector_block(
-                    BatchedVectorEnv(env_id, num_envs, num_processes=1, env_kwargs={"mode": mode}),
-                    vector_steps,
-                    args.seed,
-                ),
-            }
-            if not args.skip_async:
-                async_env = gym.vector.AsyncVectorEnv([lambda e=env_id, m=mode: gym.make(e, mode=m) for _ in range(2)])
-                blocks["gymnasium_async_vector_env_2_processes"] = vector_block(
-                    async_env, max(steps // 20, 20), args.seed
-                )
-            pairs = {"vectorised_2_processes": "vectorised_1_process"}
-            entry: dict[str, Any] = interleaved(blocks, args.repeats, pairs)
-            entry["vectorised_2_processes"].update(num_envs=num_envs, layout="this process + 1 worker process")
-            entry["vectorised_1_process"].update(num_envs=num_envs, layout="every env in this process")
-            if "gymnasium_async_vector_env_2_processes" in entry:
-                entry["gymnasium_async_vector_env_2_processes"].update(num_envs=2, layout="2 workers, 1 env each")
+            entry = measure(env_id, mode, steps, counts, args.repeats, args.seed, not args.skip_async)
             one, vec = entry["single"], entry["vectorised_2_processes"]
-            ceiling = two_independent(env_id, mode, steps, args.repeats, args.seed)
-            ceiling["speedup_vs_single"] = round(ceiling["sum_of_medians_steps_per_s"] / one["median_steps_per_s"], 2)
-            entry["two_independent_processes"] = ceiling
+            ceiling = entry["two_independent_processes"]
             line = (
                 f"{name:<32} single {one['median_steps_per_s']:9.0f}/s   "
-                f"2 processes x {num_envs // 2} envs {vec['median_steps_per_s']:7.0f}/s "
+                f"2 processes x {vec['num_envs'] // 2} envs {vec['median_steps_per_s']:7.0f}/s "
                 f"({vec['speedup_vs_single']:.2f}x; {vec['speedup_vs_vectorised_1_process']:.2f}x the same envs in one "
                 f"process; two independent processes {ceiling['speedup_vs_single']:.2f}x)"
             )
+            others = ", ".join(
+                f"{n}: {v['speedup_vs_single']:.2f}x" for n, v in entry["vectorised_2_processes_by_num_envs"].items()
+            )
+            line += f"   by num_envs {others}"
             if "gymnasium_async_vector_env_2_processes" in entry:
                 ref = entry["gymnasium_async_vector_env_2_processes"]
                 line += f"   AsyncVectorEnv {ref['median_steps_per_s']:7.0f}/s ({ref['speedup_vs_single']:.2f}x)"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -55,7 +56,7 @@ def test_call_reads_every_env(venv: BatchedVectorEnv) -> None:
 
 def test_errors_surface(venv: BatchedVectorEnv) -> None:
     venv.reset(seed=0)
-    with pytest.raises(InvalidInputError, match=re.escape("action must have shape (6,). Got: (5,)")):
+    with pytest.raises(InvalidInputError, match=re.escape("actions must have shape (4, 6). Got: (4, 5)")):
         venv.step(np.zeros((4, 5)))  # raised by the envs in this process
     actions = np.zeros((4, 6))
     actions[2:] = np.nan  # only the worker's envs get the bad rows
@@ -72,9 +73,30 @@ def test_in_process_option() -> None:
     env.close()
 
 
-def test_num_envs_must_split_evenly() -> None:
-    with pytest.raises(ConfigurationError, match="num_envs must be a positive multiple of num_processes"):
-        BatchedVectorEnv(ENV_ID, num_envs=3, num_processes=2)
+def test_uneven_groups_keep_the_env_order() -> None:
+    """1 env here and 2 in the worker (the default split of 3), then 1 here and 3 in the worker: each env
+    answers as the single env with its seed does."""
+    for num_envs, local_envs in ((3, None), (4, 1)):
+        env = make_vector_env(ENV_ID, num_envs, 2, local_envs=local_envs, mode="kinematic", episode_steps=5)
+        singles = [gym.make(ENV_ID, mode="kinematic", episode_steps=5) for _ in range(num_envs)]
+        obs, _ = env.reset(seed=3)
+        expected = [s.reset(seed=3 + i)[0] for i, s in enumerate(singles)]
+        np.testing.assert_array_equal(obs, np.stack(expected))
+        actions = np.random.default_rng(1).uniform(-1, 1, size=(num_envs, 6))
+        obs, rewards, *_ = env.step(actions)
+        for i, single in enumerate(singles):
+            o, r, *_ = single.step(actions[i])
+            np.testing.assert_array_equal(obs[i], o)
+            assert rewards[i] == r
+            single.close()
+        env.close()
+
+
+def test_group_sizes_are_checked() -> None:
+    with pytest.raises(ConfigurationError, match="num_envs must be an int >= num_processes"):
+        BatchedVectorEnv(ENV_ID, num_envs=1, num_processes=2)
+    with pytest.raises(ConfigurationError, match=r"local_envs must be an int from 1 to .* = 3"):
+        BatchedVectorEnv(ENV_ID, num_envs=4, num_processes=2, local_envs=4)
 
 
 def test_stack_infos_masks_missing_keys() -> None:
@@ -82,3 +104,39 @@ def test_stack_infos_masks_missing_keys() -> None:
     np.testing.assert_array_equal(out["a"], [1.0, 2.0])
     np.testing.assert_array_equal(out["_b"], [True, False])
     np.testing.assert_array_equal(out["b"], [True, False])
+
+
+def test_infos_that_are_not_scalars_come_through_the_pipe() -> None:
+    env = BatchedVectorEnv("tests.vector_helpers:ArrayInfo-v0", num_envs=4, num_processes=2)
+    env.reset(seed=0)
+    for step in range(1, 5):
+        actions = np.full((4, 2), 0.1) * np.arange(4)[:, None] + 0.01 * step
+        obs, rewards, _, truncated, infos = env.step(actions)
+        np.testing.assert_allclose(rewards, actions.sum(axis=1))
+        if step == 3:  # the 3-step episodes end: the last info is in final_info, the new episode's in infos
+            assert truncated.all() and infos["_final_info"].all()
+            np.testing.assert_array_equal(infos["final_info"]["steps"], [3, 3, 3, 3])
+            for i in range(4):
+                np.testing.assert_allclose(infos["final_info"]["action"][i], actions[i])
+                np.testing.assert_array_equal(infos["action"][i], [0.0, 0.0])
+            np.testing.assert_array_equal(infos["steps"], [0, 0, 0, 0])
+        else:
+            for i in range(4):
+                np.testing.assert_allclose(infos["action"][i], actions[i])
+            assert "final_info" not in infos
+            np.testing.assert_array_equal(obs[:, 2], [step % 3] * 4)
+    env.close()
+
+
+def test_a_worker_that_dies_is_reported_not_waited_for() -> None:
+    env = make_vector_env("ippo_ctrl/UR5eReach-v0", num_envs=2, num_processes=2, mode="kinematic")
+    env.reset(seed=0)
+    env.step(np.zeros((2, 6)))
+    time.sleep(0.05)  # past the worker's spin: it sleeps on its pipe, and the step rings a closed one
+    env._procs[0].kill()
+    env._procs[0].join(timeout=5)
+    with pytest.raises(WorkerError, match="ended unexpectedly"):
+        env.step(np.zeros((2, 6)))
+    with pytest.raises(WorkerError, match="ended unexpectedly"):
+        env.reset(seed=0)
+    env.close()

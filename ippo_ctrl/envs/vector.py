@@ -1,13 +1,18 @@
 """Vectorised envs: groups of env copies in a few processes, behind Gymnasium's ``VectorEnv`` interface.
 
 Gymnasium's ``AsyncVectorEnv`` runs one env per process and pays a pipe round trip per env per step. On this
-project's 2-core machine a round trip (two process wake-ups) costs 0.1-0.3 ms, several kinematic env steps
-(~0.03 ms each), so ``AsyncVectorEnv`` with two processes is slower than one env in one process
-(``benchmarks/results/env.json``). :class:`BatchedVectorEnv` splits ``num_envs`` envs into ``num_processes``
-groups: the calling process steps one group itself while worker processes step the others, and each worker
-sends its group's results back in one message, numbers packed in one array. With ``num_processes`` equal to
-the number of cores no core idles; both sides poll the pipe briefly before they sleep on it (``SPIN_S``),
-which saves most of the wake-up latency.
+project's 2-core machine a round trip costs 0.02-0.3 ms, up to ten kinematic env steps (~0.02 ms each), so
+``AsyncVectorEnv`` with two processes is slower than one env in one process (``benchmarks/results/env.json``).
+:class:`BatchedVectorEnv` splits ``num_envs`` envs into ``num_processes`` groups: the calling process steps one
+group itself while worker processes step the others.
+
+A step travels through memory that both processes map (:class:`_SharedStep`), not through a pipe: the caller
+writes a worker's rows of actions there and bumps a sequence number; the worker, which watches that number,
+steps its envs, writes their observations, rewards, flags and scalar infos back into the same block and sets
+its own number. Nothing is pickled and no system call is made on this path; a pipe carries only what does not
+fit in arrays (the last observation and info of an episode that ended, infos that are not scalars, errors)
+and the rare commands (reset, call, close). A process waiting on the other spins for ``SPIN_S``, then sleeps
+in short naps, so a worker idles without a core while the caller trains.
 
 Episodes reset in the step they end (Gymnasium's ``AutoresetMode.SAME_STEP``, as in stable-baselines3):
 the returned observation is the new episode's first, ``infos["final_obs"]`` / ``infos["final_info"]`` hold
@@ -19,9 +24,11 @@ with the calling process. A script that starts workers needs the ``if __name__ =
 from __future__ import annotations
 
 import contextlib
+import itertools
 import multiprocessing as mp
 import os
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Iterator, Sequence
@@ -33,11 +40,12 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from ippo_ctrl.exceptions import ConfigurationError, IppoCtrlError
+from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError, IppoCtrlError
 
 #: Environment variables that keep numerical libraries in a worker to one thread.
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 _SCALARS = (bool, int, float, np.bool_, np.float64, np.float32, np.int64, np.int32)
+_SCALAR_TYPES = frozenset(_SCALARS)
 
 
 class WorkerError(IppoCtrlError, RuntimeError):
@@ -68,11 +76,28 @@ def _single_threaded_environ() -> Iterator[None]:
                 os.environ[name] = value
 
 
-#: How long a process polls a pipe (yielding the CPU between polls) before it sleeps on it [s]. Waking a
-#: sleeping process costs 0.1-0.5 ms on this project's virtual machine, as much as ten kinematic env steps;
-#: the answer to a step usually comes sooner than this. Measured: kinematic 2-process speed-up 0.91x without
-#: polling, 1.17x with it (64 envs); during a long pause (a policy update) a worker polls 2 ms, then sleeps.
+#: How long a waiting process spins (checking the other side's sequence number, yielding the CPU now and then)
+#: before it naps [s]. Waking a sleeping process costs 0.1-0.5 ms on this project's virtual machine, as much
+#: as ten kinematic env steps; the other side's answer to a step usually comes sooner than this.
 SPIN_S = 0.002
+#: The caller's naps once its spin is over [s]: the first is ``NAP_S``, each next twice as long up to
+#: ``MAX_NAP_S`` (a worker whose step takes long). A worker whose spin is over sleeps on its pipe instead, and
+#: the caller wakes it: an idle worker costs nothing, also to the other processes on its core.
+NAP_S = 0.0001
+MAX_NAP_S = 0.002
+#: How long a sleeping worker waits on its pipe before it looks at its sequence number again [s]: a safety
+#: net only, every command rings it.
+SLEEP_CHECK_S = 0.05
+_fence_lock = threading.Lock()
+
+
+def _fence() -> None:
+    """A full memory barrier (taking a lock is an atomic read-modify-write): a store before it is seen by the
+    other process before a load after it reads, which the sleep handshake below needs."""
+    with _fence_lock:
+        pass
+
+
 _yield = getattr(os, "sched_yield", lambda: None)
 
 
@@ -84,6 +109,112 @@ def _recv(conn: Connection, spin_s: float = SPIN_S) -> Any:
             break
         _yield()
     return conn.recv()
+
+
+# -- the shared step block ----------------------------------------------------------------------------------
+
+#: Control words of a shared block: the caller's sequence number, the worker's, the command, the result flags,
+#: and whether the worker sleeps on its pipe (then the caller rings it: it sends ``None``).
+_SEQ, _DONE, _CMD, _FLAGS, _ASLEEP = range(5)
+_CONTROL_WORDS = 5
+_STEP, _PIPE = 0, 1  # _CMD: a step in the block, or a command on the pipe
+_ERROR, _EXTRAS = 1, 2  # _FLAGS: the pipe holds a traceback, or the step's extras
+#: Scalar info values a step's table holds per env; an env with more sends its infos over the pipe.
+MAX_INFO_COLUMNS = 16
+
+
+def _aligned(nbytes: int) -> int:
+    return -(-nbytes // 8) * 8
+
+
+class _SharedStep:
+    """Views into one worker's block of shared memory: control words, actions, observations and the table.
+
+    The table is (k, 3 + MAX_INFO_COLUMNS) float64: reward, terminated, truncated, then the group's scalar
+    info values in the order of its layout. Both processes build the same views from the same ``spec``.
+    """
+
+    def __init__(self, raw: Any, spec: tuple) -> None:
+        k, obs_shape, obs_dtype, act_shape, act_dtype = spec
+        buf = memoryview(raw).cast("B")
+        offset = 0
+
+        def take(shape: tuple[int, ...], dtype: Any) -> np.ndarray:
+            nonlocal offset
+            dtype = np.dtype(dtype)
+            count = int(np.prod(shape))
+            view = np.frombuffer(buf, dtype=dtype, count=count, offset=offset).reshape(shape)
+            offset += _aligned(count * dtype.itemsize)
+            return view
+
+        self.ctrl = take((_CONTROL_WORDS,), np.int64)
+        self.table = take((k, 3 + MAX_INFO_COLUMNS), np.float64)
+        self.obs = take((k, *obs_shape), obs_dtype)
+        self.actions = take((k, *act_shape), act_dtype)
+
+    @staticmethod
+    def nbytes(spec: tuple) -> int:
+        k, obs_shape, obs_dtype, act_shape, act_dtype = spec
+        sizes = [
+            (_CONTROL_WORDS, np.int64),
+            (k * (3 + MAX_INFO_COLUMNS), np.float64),
+            (k * int(np.prod(obs_shape)), obs_dtype),
+            (k * int(np.prod(act_shape)), act_dtype),
+        ]
+        return sum(_aligned(count * np.dtype(dtype).itemsize) for count, dtype in sizes)
+
+
+def _await_change(ctrl: np.ndarray, index: int, old: int, check: Any = None) -> int:
+    """Wait until ``ctrl[index] != old`` and return the new value: spin for ``SPIN_S``, then nap, calling
+    ``check()`` after each nap (it returns True to stop waiting; then the old value comes back)."""
+    value = int(ctrl[index])
+    if value != old:
+        return value
+    deadline = time.perf_counter() + SPIN_S
+    while time.perf_counter() < deadline:
+        for _ in range(50):
+            value = int(ctrl[index])
+            if value != old:
+                return value
+        _yield()
+    nap = NAP_S
+    while True:
+        time.sleep(nap)
+        nap = min(2.0 * nap, MAX_NAP_S)
+        value = int(ctrl[index])
+        if value != old:
+            return value
+        if check is not None and check():
+            return old
+
+
+def _await_command(ctrl: np.ndarray, seq: int, conn: Connection) -> int:
+    """The worker's wait for the caller's next sequence number after ``seq``: spin for ``SPIN_S``, then sleep
+    on the pipe. Handshake: the worker sets ``_ASLEEP``, then reads the number; the caller sets the number,
+    then reads ``_ASLEEP`` and rings (a fence on each side keeps both from missing the other's store). A bell
+    that arrives after the worker already woke stays in the pipe and is read here the next time (or skipped
+    by the command reader). EOFError: the caller is gone."""
+    deadline = time.perf_counter() + SPIN_S
+    while time.perf_counter() < deadline:
+        for _ in range(50):
+            value = int(ctrl[_SEQ])
+            if value != seq:
+                return value
+        _yield()
+    ctrl[_ASLEEP] = 1
+    _fence()
+    try:
+        while True:
+            value = int(ctrl[_SEQ])
+            if value != seq:
+                return value
+            if conn.poll(SLEEP_CHECK_S):
+                value = int(ctrl[_SEQ])
+                if value != seq:
+                    return value
+                conn.recv()  # a bell from an earlier wake (or EOFError)
+    finally:
+        ctrl[_ASLEEP] = 0
 
 
 # -- infos ------------------------------------------------------------------------------------------------------
@@ -132,18 +263,34 @@ def _concatenate_infos(parts: Sequence[dict[str, Any]], sizes: Sequence[int]) ->
     return out
 
 
-class _GroupStep(NamedTuple):
-    """One group's step, in the form that travels over a pipe.
+def _scatter_infos(infos: Sequence[dict[str, Any]], indices: Sequence[int], n: int) -> dict[str, Any]:
+    """:func:`stack_infos` over ``n`` envs of which only those at ``indices`` have an info (``infos``, in
+    that order): the others get zeros (None for objects) and a False mask."""
+    return _scatter(stack_infos(infos), np.asarray(indices, dtype=np.intp), n)
 
-    ``table`` is (k, 3 + m) float64: reward, terminated, truncated, then the m info values named by
-    ``layout`` (key, dtype) when every env's info holds the same scalar keys; otherwise ``layout`` is None
-    and ``infos`` carries the vector infos. ``finals`` maps an env's index in the group to the last
-    observation and info of the episode that ended there.
-    """
 
-    obs: np.ndarray
-    table: np.ndarray
-    layout: tuple[tuple[str, str], ...] | None
+def _scatter(stacked: dict[str, Any], where: np.ndarray, n: int) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in stacked.items():
+        if isinstance(value, dict):
+            out[key] = _scatter(value, where, n)
+            continue
+        full = np.full(n, None, dtype=object) if value.dtype == object else np.zeros(n, dtype=value.dtype)
+        full[where] = value
+        out[key] = full
+    return out
+
+
+#: A group's info layout: (key, dtype) of each scalar info value, in table column order.
+Layout = tuple[tuple[str, str], ...]
+
+
+class _GroupResult(NamedTuple):
+    """What a group's step leaves outside the table: its ``layout`` (None when the infos are not all scalars
+    with the same keys; then ``infos`` holds its vector infos) and ``finals``, which maps an env's index in
+    the group to the last observation and info of the episode that ended there."""
+
+    layout: Layout | None
     infos: dict[str, Any] | None
     finals: dict[int, tuple[Any, dict[str, Any]]]
 
@@ -155,31 +302,49 @@ class _EnvGroup:
         import ippo_ctrl  # noqa: F401  (registers the ids in a fresh process)
 
         self.envs = [gym.make(env_id, **env_kwargs) for _ in range(count)]
+        self._keys: tuple[str, ...] | None = None
+        self._layout: Layout | None = None
 
     def reset(self, seeds: Sequence[int | None], options: dict[str, Any] | None) -> tuple[np.ndarray, dict]:
         results = [env.reset(seed=s, options=options) for env, s in zip(self.envs, seeds, strict=True)]
         return np.stack([r[0] for r in results]), stack_infos([r[1] for r in results])
 
-    def step(self, actions: np.ndarray) -> _GroupStep:
-        obs, rows, infos = [], [], []
+    def step_into(self, actions: np.ndarray, obs_out: np.ndarray, table_out: np.ndarray) -> _GroupResult:
+        """Step env ``i`` with ``actions[i]``; its observation goes to ``obs_out[i]``, its reward, flags and
+        scalar infos to ``table_out[i]``."""
+        rows, infos = [], []
         finals: dict[int, tuple[Any, dict[str, Any]]] = {}
         for i, env in enumerate(self.envs):
             o, r, te, tr, info = env.step(actions[i])
             if te or tr:
                 finals[i] = (o, info)
                 o, info = env.reset()
-            obs.append(o)
-            rows.append((r, te, tr))
+            obs_out[i] = o
+            rows.append((r, te, tr, *info.values()))
             infos.append(info)
-        first = infos[0]
-        keys = first.keys()
-        if all(type(v) in _SCALARS for v in first.values()) and all(info.keys() == keys for info in infos):
-            table = np.array(
-                [(*row, *(info[key] for key in keys)) for row, info in zip(rows, infos, strict=True)], dtype=float
-            )
-            layout = tuple((key, np.asarray(value).dtype.str) for key, value in first.items())
-            return _GroupStep(np.stack(obs), table, layout, None, finals)
-        return _GroupStep(np.stack(obs), np.array(rows, dtype=float), None, stack_infos(infos), finals)
+        layout = self._scalar_layout(infos)
+        if layout is None:
+            table_out[:, :3] = [row[:3] for row in rows]
+            return _GroupResult(None, stack_infos(infos), finals)
+        table_out[:, : 3 + len(layout)] = rows
+        return _GroupResult(layout, None, finals)
+
+    def _scalar_layout(self, infos: Sequence[dict[str, Any]]) -> Layout | None:
+        """The table layout of these infos, or None unless every one holds the same scalar keys in the same
+        order (at most ``MAX_INFO_COLUMNS``)."""
+        keys = tuple(infos[0])
+        if keys != self._keys or self._layout is None:
+            self._keys = keys
+            items = infos[0].items()
+            scalar = len(keys) <= MAX_INFO_COLUMNS and all(type(v) in _SCALARS for _, v in items)
+            self._layout = tuple((k, np.asarray(v).dtype.str) for k, v in items) if scalar else None
+        if self._layout is None:
+            return None
+        scalars = _SCALAR_TYPES
+        for info in infos:
+            if tuple(info) != keys or not scalars.issuperset(map(type, info.values())):
+                return None
+        return self._layout
 
     def call(self, name: str, args: tuple, kwargs: dict[str, Any]) -> list[Any]:
         out = []
@@ -193,30 +358,61 @@ class _EnvGroup:
             env.close()
 
 
-def _worker(conn: Connection, env_id: str, env_kwargs: dict[str, Any], count: int) -> None:
+def _serve_step(group: _EnvGroup, shared: _SharedStep, conn: Connection, sent: list[Layout | None]) -> None:
+    """One step of the worker's group through the shared block; extras and errors go over the pipe."""
+    try:
+        result = group.step_into(shared.actions, shared.obs, shared.table)
+    except Exception:
+        shared.ctrl[_FLAGS] = _ERROR
+        conn.send(("error", traceback.format_exc()))
+        return
+    if result.layout is not None and result.layout == sent[0] and not result.finals:
+        shared.ctrl[_FLAGS] = 0
+        return
+    sent[0] = result.layout
+    shared.ctrl[_FLAGS] = _EXTRAS
+    conn.send(("ok", result))
+
+
+def _worker(conn: Connection, env_id: str, env_kwargs: dict[str, Any], count: int, raw: Any, spec: tuple) -> None:
     limit_threads()
     group = None
     try:
         group = _EnvGroup(env_id, env_kwargs, count)
+        shared = _SharedStep(raw, spec)
+        ctrl = shared.ctrl
         conn.send(("ok", None))
+        seq = int(ctrl[_SEQ])
+        sent: list[Layout | None] = [None]  # the layout the caller last received
         while True:
-            cmd, payload = _recv(conn)
+            new = _await_command(ctrl, seq, conn)
+            if ctrl[_CMD] == _STEP:
+                _serve_step(group, shared, conn, sent)
+                seq = new
+                ctrl[_DONE] = seq
+                continue
+            message = conn.recv()  # a command (after any bells), or EOFError: the caller is gone
+            while message is None:
+                message = conn.recv()
+            cmd, payload = message
+            seq = int(ctrl[_SEQ])
             try:
-                if cmd == "step":
-                    result: Any = group.step(payload)
-                elif cmd == "reset":
-                    result = group.reset(*payload)
+                if cmd == "reset":
+                    result: Any = group.reset(*payload)
                 elif cmd == "call":
                     result = group.call(*payload)
                 elif cmd == "close":
                     group.close()
+                    ctrl[_DONE] = seq
                     conn.send(("ok", None))
                     return
                 else:
                     raise ValueError(f"unknown command {cmd!r}")
             except Exception:
+                ctrl[_DONE] = seq
                 conn.send(("error", traceback.format_exc()))
                 continue
+            ctrl[_DONE] = seq
             conn.send(("ok", result))
     except (EOFError, KeyboardInterrupt):
         pass
@@ -243,8 +439,12 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
         env_kwargs: Keyword arguments for ``gymnasium.make(env_id, ...)``.
         context: Multiprocessing start method. ``"forkserver"`` (the default where available) starts workers
             from a clean process, which stays safe when this one already runs torch threads.
+        local_envs: Envs stepped in this process (default: an equal share, ``num_envs // num_processes``);
+            the workers split the rest evenly. This process also does the caller's work between steps (a
+            policy's forward pass, the vector step's own bookkeeping), so a smaller share here can keep the
+            workers from waiting on it.
 
-    Env ``i`` lives in group ``i // (num_envs // num_processes)``; group 0 is stepped in this process.
+    The envs are numbered by group: this process's first, then each worker's.
     """
 
     metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.SAME_STEP}  # noqa: RUF012
@@ -256,12 +456,21 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
         num_processes: int = 2,
         env_kwargs: dict[str, Any] | None = None,
         context: str | None = None,
+        local_envs: int | None = None,
     ) -> None:
         if not (isinstance(num_processes, int) and num_processes >= 1):
             raise ConfigurationError(f"num_processes must be an int >= 1. Got: {num_processes!r}")
-        if not (isinstance(num_envs, int) and num_envs >= num_processes and num_envs % num_processes == 0):
+        if not (isinstance(num_envs, int) and num_envs >= num_processes):
+            raise ConfigurationError(f"num_envs must be an int >= num_processes ({num_processes}). Got: {num_envs!r}")
+        workers = num_processes - 1
+        if local_envs is None:
+            local_envs = num_envs // num_processes
+        if not (isinstance(local_envs, int) and 1 <= local_envs <= num_envs - workers) or (
+            workers == 0 and local_envs != num_envs
+        ):
             raise ConfigurationError(
-                f"num_envs must be a positive multiple of num_processes ({num_processes}). Got: {num_envs!r}"
+                f"local_envs must be an int from 1 to num_envs - (num_processes - 1) = {num_envs - workers} "
+                f"(num_envs with one process). Got: {local_envs!r}"
             )
         methods = mp.get_all_start_methods()
         if context is None:
@@ -270,26 +479,18 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
             raise ConfigurationError(f"unknown start method {context!r}. Expected one of: {', '.join(methods)}")
         self.num_envs = num_envs
         self.num_processes = num_processes
-        self._group_size = k = num_envs // num_processes
+        rest = num_envs - local_envs
+        sizes = [local_envs] + [rest // workers + (w < rest % workers) for w in range(workers)]
+        starts = list(itertools.accumulate(sizes, initial=0))
+        self._rows = [slice(a, b) for a, b in itertools.pairwise(starts)]  # each group's, this process's first
+        self._sizes = sizes
         self._closed = False
         self._conns: list[Connection] = []
         self._procs: list[Any] = []
+        self._shared: list[_SharedStep] = []
+        self._layouts: list[Layout | None] = []  # each worker's last layout
         kwargs = dict(env_kwargs or {})
-        ctx = mp.get_context(context)
-        with _single_threaded_environ():  # a spawned worker (or the forkserver) starts with these set
-            for _ in range(num_processes - 1):
-                parent, child = ctx.Pipe()
-                proc = ctx.Process(target=_worker, args=(child, env_id, kwargs, k), daemon=True)
-                proc.start()
-                child.close()
-                self._conns.append(parent)
-                self._procs.append(proc)
-        try:
-            self._local = _EnvGroup(env_id, kwargs, k)
-            self._gather()
-        except Exception:
-            self.close()
-            raise
+        self._local = _EnvGroup(env_id, kwargs, local_envs)
         env = self._local.envs[0]
         self.single_observation_space = env.observation_space
         self.single_action_space = env.action_space
@@ -298,6 +499,30 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
         self.metadata = {**env.metadata, "autoreset_mode": AutoresetMode.SAME_STEP}
         self.spec = env.spec
         self.render_mode = None
+        self._obs_shape = tuple(env.observation_space.shape or ())
+        self._obs_dtype = np.dtype(env.observation_space.dtype or np.float32)
+        self._act_shape = tuple(env.action_space.shape or ())
+        act_dtype = np.dtype(env.action_space.dtype or np.float64)
+        # float actions travel as float64, so a worker's envs get the values this process's envs get
+        act_dtype = np.dtype(np.float64) if act_dtype.kind == "f" else act_dtype
+        ctx = mp.get_context(context)
+        try:
+            with _single_threaded_environ():  # a spawned worker (or the forkserver) starts with these set
+                for k in sizes[1:]:
+                    spec = (k, self._obs_shape, self._obs_dtype.str, self._act_shape, act_dtype.str)
+                    raw = ctx.RawArray("b", _SharedStep.nbytes(spec))
+                    parent, child = ctx.Pipe()
+                    proc = ctx.Process(target=_worker, args=(child, env_id, kwargs, k, raw, spec), daemon=True)
+                    proc.start()
+                    child.close()
+                    self._conns.append(parent)
+                    self._procs.append(proc)
+                    self._shared.append(_SharedStep(raw, spec))
+                    self._layouts.append(None)
+            self._gather()
+        except Exception:
+            self.close()
+            raise
 
     # -- messaging --------------------------------------------------------------------------------------------
 
@@ -323,12 +548,28 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
             raise error
         return results
 
+    def _signal(self, w: int, cmd: int) -> int:
+        """Bump worker ``w``'s sequence number with command ``cmd``; returns the new number."""
+        ctrl = self._shared[w].ctrl
+        ctrl[_CMD] = cmd
+        seq = int(ctrl[_SEQ]) + 1
+        ctrl[_SEQ] = seq
+        _fence()
+        if ctrl[_ASLEEP]:
+            with contextlib.suppress(OSError):  # a worker that is gone is reported by whoever waits for it
+                self._conns[w].send(None)  # ring
+        return seq
+
     def _run(self, cmd: str, payloads: Sequence[Any], local: Any) -> list[Any]:
         """Send ``payloads[w]`` to worker ``w``, run ``local()`` here meanwhile, then collect: [local, *workers]."""
         if self._closed:
             raise IppoCtrlError("this vector env is closed")
-        for conn, payload in zip(self._conns, payloads, strict=True):
-            conn.send((cmd, payload))
+        for w, (conn, payload) in enumerate(zip(self._conns, payloads, strict=True)):
+            self._signal(w, _PIPE)
+            try:
+                conn.send((cmd, payload))
+            except OSError as exc:
+                raise WorkerError("a worker process ended unexpectedly") from exc
         try:
             mine = local()
         except Exception:
@@ -336,6 +577,24 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
                 self._gather()
             raise
         return [mine, *self._gather()]
+
+    def _await_step(self, w: int, seq: int) -> _GroupResult | None:
+        """Wait for worker ``w`` to finish step ``seq``; its extras (or None), or :class:`WorkerError`."""
+        shared, proc = self._shared[w], self._procs[w]
+        done = int(shared.ctrl[_DONE])
+        while done != seq:
+            seen = _await_change(shared.ctrl, _DONE, done, lambda: proc.exitcode is not None)
+            if seen == done:
+                raise WorkerError(f"a worker process ended unexpectedly (exit code {proc.exitcode})")
+            done = seen
+        flags = int(shared.ctrl[_FLAGS])
+        if flags == _ERROR:
+            raise WorkerError(f"an env in a worker raised:\n{self._conns[w].recv()[1]}")
+        if flags == _EXTRAS:
+            result: _GroupResult = self._conns[w].recv()[1]
+            self._layouts[w] = result.layout
+            return result
+        return _GroupResult(self._layouts[w], None, {})
 
     # -- Gymnasium VectorEnv API ------------------------------------------------------------------------------
 
@@ -349,47 +608,67 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
             seeds = list(seed)
             if len(seeds) != self.num_envs:
                 raise ConfigurationError(f"seed must hold {self.num_envs} values. Got: {len(seeds)}")
-        k = self._group_size
-        chunks = [seeds[g * k : (g + 1) * k] for g in range(self.num_processes)]
+        chunks = [seeds[rows] for rows in self._rows]
         parts = self._run(
             "reset", [(chunk, options) for chunk in chunks[1:]], lambda: self._local.reset(chunks[0], options)
         )
         obs = np.concatenate([part[0] for part in parts])
-        return obs, _concatenate_infos([part[1] for part in parts], [k] * self.num_processes)
+        return obs, _concatenate_infos([part[1] for part in parts], self._sizes)
 
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        """Step every env with its row of ``actions`` (shape (num_envs, action size))."""
+        """Step every env with its row of ``actions`` (shape (num_envs, *action shape))."""
+        if self._closed:
+            raise IppoCtrlError("this vector env is closed")
         actions = np.asarray(actions)
-        if actions.shape[:1] != (self.num_envs,):
-            raise ConfigurationError(f"actions must have {self.num_envs} rows. Got: shape {actions.shape}")
-        k = self._group_size
-        parts: list[_GroupStep] = self._run(
-            "step",
-            [actions[g * k : (g + 1) * k] for g in range(1, self.num_processes)],
-            lambda: self._local.step(actions[:k]),
-        )
-        obs = np.concatenate([p.obs for p in parts])
-        table = np.concatenate([p.table for p in parts])
+        expected = (self.num_envs, *self._act_shape)
+        if actions.shape != expected:
+            raise InvalidInputError(f"actions must have shape {expected}. Got: {actions.shape}")
+        n, groups = self.num_envs, self._rows
+        seqs = []
+        for w, shared in enumerate(self._shared):
+            shared.actions[...] = actions[groups[w + 1]]
+            seqs.append(self._signal(w, _STEP))
+        obs = np.empty((n, *self._obs_shape), dtype=self._obs_dtype)
+        table = np.empty((n, 3 + MAX_INFO_COLUMNS))
+        parts: list[_GroupResult] = []
+        error: Exception | None = None
+        try:
+            rows = groups[0]
+            parts.append(self._local.step_into(actions[rows], obs[rows], table[rows]))
+        except Exception as exc:
+            error = exc
+        for w, shared in enumerate(self._shared):
+            try:
+                parts.append(self._await_step(w, seqs[w]))
+            except WorkerError as exc:
+                error = error or exc
+                continue
+            rows = groups[w + 1]
+            obs[rows] = shared.obs
+            table[rows] = shared.table
+        if error is not None:
+            raise error
         layout = parts[0].layout
         if layout is not None and all(p.layout == layout for p in parts):
-            ones = np.ones(self.num_envs, dtype=bool)
             infos: dict[str, Any] = {}
             for j, (key, dtype) in enumerate(layout, start=3):
                 infos[key] = table[:, j].astype(dtype)
-                infos[f"_{key}"] = ones.copy()
+                infos[f"_{key}"] = np.ones(n, dtype=bool)
         else:
-            infos = _concatenate_infos([_group_infos(p) for p in parts], [k] * self.num_processes)
-        finals = {g * k + i: value for g, p in enumerate(parts) for i, value in p.finals.items()}
+            infos = _concatenate_infos(
+                [_group_infos(p, table[rows]) for p, rows in zip(parts, groups, strict=True)], self._sizes
+            )
+        finals = {rows.start + i: value for p, rows in zip(parts, groups, strict=True) for i, value in p.finals.items()}
         if finals:
-            mask = np.zeros(self.num_envs, dtype=bool)
-            mask[list(finals)] = True
-            final_obs = np.full(self.num_envs, None, dtype=object)
-            final_info: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
-            for i, (o, info) in finals.items():
-                final_obs[i] = o
-                final_info[i] = info
+            where = sorted(finals)
+            mask = np.zeros(n, dtype=bool)
+            mask[where] = True
+            final_obs = np.full(n, None, dtype=object)
+            for i in where:
+                final_obs[i] = finals[i][0]
             infos["final_obs"], infos["_final_obs"] = final_obs, mask
-            infos["final_info"], infos["_final_info"] = stack_infos(final_info), mask.copy()
+            infos["final_info"] = _scatter_infos([finals[i][1] for i in where], where, n)
+            infos["_final_info"] = mask.copy()
         return obs, table[:, 0].copy(), table[:, 1] != 0, table[:, 2] != 0, infos
 
     def call(self, name: str, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
@@ -407,8 +686,9 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
         if self._closed:
             return
         self._closed = True
-        for conn in self._conns:
+        for w, conn in enumerate(self._conns):
             with contextlib.suppress(BrokenPipeError, EOFError, OSError):
+                self._signal(w, _PIPE)
                 conn.send(("close", None))
                 if conn.poll(5.0):
                     conn.recv()
@@ -419,7 +699,7 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
                 proc.join(timeout=1)
         for conn in self._conns:
             conn.close()
-        self._conns, self._procs = [], []
+        self._conns, self._procs, self._shared = [], [], []
         local = getattr(self, "_local", None)
         if local is not None:
             local.close()
@@ -430,21 +710,26 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
                 self.close_extras()
 
 
-def _group_infos(part: _GroupStep) -> dict[str, Any]:
-    """A group's vector infos, from its packed table or as sent."""
+def _group_infos(part: _GroupResult, table: np.ndarray) -> dict[str, Any]:
+    """A group's vector infos, from its rows of the table or as sent."""
     if part.layout is None:
         return part.infos or {}
-    n = part.table.shape[0]
+    n = table.shape[0]
     infos: dict[str, Any] = {}
     for j, (key, dtype) in enumerate(part.layout, start=3):
-        infos[key] = part.table[:, j].astype(dtype)
+        infos[key] = table[:, j].astype(dtype)
         infos[f"_{key}"] = np.ones(n, dtype=bool)
     return infos
 
 
 def make_vector_env(
-    env_id: str, num_envs: int = 8, num_processes: int = 2, context: str | None = None, **env_kwargs: Any
+    env_id: str,
+    num_envs: int = 8,
+    num_processes: int = 2,
+    context: str | None = None,
+    local_envs: int | None = None,
+    **env_kwargs: Any,
 ) -> BatchedVectorEnv:
     """``num_envs`` copies of ``env_id`` made with ``env_kwargs``, stepped in ``num_processes`` processes
-    (this one included; see :class:`BatchedVectorEnv`)."""
-    return BatchedVectorEnv(env_id, num_envs, num_processes, env_kwargs, context)
+    (this one included, ``local_envs`` of them here; see :class:`BatchedVectorEnv`)."""
+    return BatchedVectorEnv(env_id, num_envs, num_processes, env_kwargs, context, local_envs)

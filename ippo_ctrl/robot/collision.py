@@ -56,6 +56,10 @@ SELF_COLLISION_GROUPS = (
 )
 
 
+#: One of near_set's groups: (GeometryData, its results, member pair indices, kind, the members' results).
+_Group = tuple[pin.GeometryData, list[coal.DistanceResult], tuple[int, ...], str, list[coal.DistanceResult]]
+
+
 @dataclass(frozen=True)
 class PairInfo:
     """What a row of :class:`Distances` refers to.
@@ -314,14 +318,21 @@ class CollisionModel:
         self._all_results = self._all_data.distanceResults
         self._obstacle_ids = obstacle_ids
         self._set_obstacle_state(obstacles)
-        # near_pairs: one GeometryData per group (each obstacle, the table, self-collision), its pairs active.
-        groups: list[list[int]] = [[i for i, p in enumerate(pairs) if p.obstacle == k] for k in range(len(obstacles))]
+        self._groups_built: list[_Group] | None = None  # near_set's, built on its first call (envs never ask)
+
+    @property
+    def _groups(self) -> list[_Group]:
+        """near_set's groups: one GeometryData per group (each obstacle, the table, self-collision) with its
+        pairs active, as (GeometryData, its results, members, kind, the members' results), in KINDS order."""
+        if self._groups_built is not None:
+            return self._groups_built
+        pairs, gm = self.pairs, self.geometry_model
+        groups: list[list[int]] = [
+            [i for i, p in enumerate(pairs) if p.obstacle == k] for k in range(len(self._obstacle_ids))
+        ]
         groups.append([i for i, p in enumerate(pairs) if p.kind == "table"])
         groups.append([i for i, p in enumerate(pairs) if p.kind == "self"])
-        # (GeometryData, its results, members, kind, the members' results), in KINDS order.
-        self._groups: list[
-            tuple[pin.GeometryData, list[coal.DistanceResult], tuple[int, ...], str, list[coal.DistanceResult]]
-        ] = []
+        built = []
         for members in groups:
             if not members:
                 continue
@@ -334,7 +345,9 @@ class CollisionModel:
             # Plain lists of the (live) result objects, all and the group's own: cheaper than the bound vector.
             results = list(gd.distanceResults)
             own = [results[i] for i in members]
-            self._groups.append((gd, results, tuple(members), pairs[members[0]].kind, own))
+            built.append((gd, results, tuple(members), pairs[members[0]].kind, own))
+        self._groups_built = built
+        return built
 
     # -- obstacles ------------------------------------------------------------------------------------------------
 
