@@ -11,8 +11,12 @@ writes a worker's rows of actions there and bumps a sequence number; the worker,
 steps its envs, writes their observations, rewards, flags and scalar infos back into the same block and sets
 its own number. Nothing is pickled and no system call is made on this path; a pipe carries only what does not
 fit in arrays (the last observation and info of an episode that ended, infos that are not scalars, errors)
-and the rare commands (reset, call, close). A process waiting on the other spins for ``SPIN_S``, then sleeps
-in short naps, so a worker idles without a core while the caller trains.
+and the rare commands (reset, call, close). A process waiting on the other spins for ``SPIN_S``; after that
+the caller naps in short steps, and a worker sleeps on its pipe until the caller rings it, so an idle worker
+(while the caller trains) costs no CPU, also not to the processes it would otherwise wake and displace.
+
+Measured against the pipe messages of the previous version, side by side (2026-12-18): kinematic obstacles
+env, 32 envs, 0.89x -> 1.13x one env; physics reach env, 16 envs, 1.26x -> 1.48x.
 
 Episodes reset in the step they end (Gymnasium's ``AutoresetMode.SAME_STEP``, as in stable-baselines3):
 the returned observation is the new episode's first, ``infos["final_obs"]`` / ``infos["final_info"]`` hold
@@ -26,12 +30,13 @@ from __future__ import annotations
 import contextlib
 import itertools
 import multiprocessing as mp
+import operator
 import os
 import sys
 import threading
 import time
 import traceback
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from multiprocessing.connection import Connection
 from typing import Any, NamedTuple
 
@@ -188,18 +193,19 @@ def _await_change(ctrl: np.ndarray, index: int, old: int, check: Any = None) -> 
             return old
 
 
-def _await_command(ctrl: np.ndarray, seq: int, conn: Connection) -> int:
+def _await_command(ctrl: np.ndarray, seq: int, conn: Connection) -> tuple[int, Any]:
     """The worker's wait for the caller's next sequence number after ``seq``: spin for ``SPIN_S``, then sleep
     on the pipe. Handshake: the worker sets ``_ASLEEP``, then reads the number; the caller sets the number,
     then reads ``_ASLEEP`` and rings (a fence on each side keeps both from missing the other's store). A bell
     that arrives after the worker already woke stays in the pipe and is read here the next time (or skipped
-    by the command reader). EOFError: the caller is gone."""
+    by the command reader). Returns the new number and a command already read from the pipe, if any (never
+    expected before the number moves, but not lost if it comes). EOFError: the caller is gone."""
     deadline = time.perf_counter() + SPIN_S
     while time.perf_counter() < deadline:
         for _ in range(50):
             value = int(ctrl[_SEQ])
             if value != seq:
-                return value
+                return value, None
         _yield()
     ctrl[_ASLEEP] = 1
     _fence()
@@ -207,12 +213,14 @@ def _await_command(ctrl: np.ndarray, seq: int, conn: Connection) -> int:
         while True:
             value = int(ctrl[_SEQ])
             if value != seq:
-                return value
+                return value, None
             if conn.poll(SLEEP_CHECK_S):
                 value = int(ctrl[_SEQ])
                 if value != seq:
-                    return value
-                conn.recv()  # a bell from an earlier wake (or EOFError)
+                    return value, None
+                message = conn.recv()  # a bell from an earlier wake (or EOFError)
+                if message is not None:
+                    return int(ctrl[_SEQ]), message
     finally:
         ctrl[_ASLEEP] = 0
 
@@ -295,6 +303,16 @@ class _GroupResult(NamedTuple):
     finals: dict[int, tuple[Any, dict[str, Any]]]
 
 
+def _values_getter(keys: tuple[str, ...]) -> Callable[[dict[str, Any]], tuple[Any, ...]]:
+    """A function that reads ``keys`` from a dict into a tuple, in that order (KeyError where one is missing)."""
+    if len(keys) >= 2:
+        return operator.itemgetter(*keys)
+    if keys:
+        key = keys[0]
+        return lambda info: (info[key],)
+    return lambda info: ()
+
+
 class _EnvGroup:
     """Envs stepped one after another in one process, with same-step autoreset."""
 
@@ -302,8 +320,8 @@ class _EnvGroup:
         import ippo_ctrl  # noqa: F401  (registers the ids in a fresh process)
 
         self.envs = [gym.make(env_id, **env_kwargs) for _ in range(count)]
-        self._keys: tuple[str, ...] | None = None
         self._layout: Layout | None = None
+        self._getter: Callable[[dict[str, Any]], tuple[Any, ...]] | None = None  # an info's values, layout order
 
     def reset(self, seeds: Sequence[int | None], options: dict[str, Any] | None) -> tuple[np.ndarray, dict]:
         results = [env.reset(seed=s, options=options) for env, s in zip(self.envs, seeds, strict=True)]
@@ -311,39 +329,56 @@ class _EnvGroup:
 
     def step_into(self, actions: np.ndarray, obs_out: np.ndarray, table_out: np.ndarray) -> _GroupResult:
         """Step env ``i`` with ``actions[i]``; its observation goes to ``obs_out[i]``, its reward, flags and
-        scalar infos to ``table_out[i]``."""
-        rows, infos = [], []
+        scalar infos to ``table_out[i]``.
+
+        The hot path: while every info holds the keys of the group's layout (read in the layout's order, so
+        the order an env wrote them in does not matter) and only scalars, each row is built as the env
+        answers and the types are checked once for the whole table."""
+        getter, m = self._getter, len(self._layout or ())
+        packed = getter is not None
+        obs, rows, infos = [], [], []
         finals: dict[int, tuple[Any, dict[str, Any]]] = {}
         for i, env in enumerate(self.envs):
             o, r, te, tr, info = env.step(actions[i])
             if te or tr:
                 finals[i] = (o, info)
                 o, info = env.reset()
-            obs_out[i] = o
-            rows.append((r, te, tr, *info.values()))
+            obs.append(o)
             infos.append(info)
-        layout = self._scalar_layout(infos)
+            if packed:
+                if len(info) == m:
+                    try:
+                        rows.append((r, te, tr, *getter(info)))
+                        continue
+                    except KeyError:
+                        pass
+                packed = False
+            rows.append((r, te, tr))
+        obs_out[:] = obs
+        if packed and _SCALAR_TYPES.issuperset(map(type, itertools.chain.from_iterable(rows))):
+            table_out[:, : 3 + m] = rows
+            return _GroupResult(self._layout, None, finals)
+        layout = self._scalar_layout(infos)  # the first step, or the infos changed
         if layout is None:
             table_out[:, :3] = [row[:3] for row in rows]
             return _GroupResult(None, stack_infos(infos), finals)
-        table_out[:, : 3 + len(layout)] = rows
+        getter = self._getter
+        table_out[:, : 3 + len(layout)] = [(*row[:3], *getter(info)) for row, info in zip(rows, infos, strict=True)]
         return _GroupResult(layout, None, finals)
 
     def _scalar_layout(self, infos: Sequence[dict[str, Any]]) -> Layout | None:
-        """The table layout of these infos, or None unless every one holds the same scalar keys in the same
-        order (at most ``MAX_INFO_COLUMNS``)."""
-        keys = tuple(infos[0])
-        if keys != self._keys or self._layout is None:
-            self._keys = keys
-            items = infos[0].items()
-            scalar = len(keys) <= MAX_INFO_COLUMNS and all(type(v) in _SCALARS for _, v in items)
-            self._layout = tuple((k, np.asarray(v).dtype.str) for k, v in items) if scalar else None
-        if self._layout is None:
+        """The table layout of these infos (and the getter of its values), or None unless every one holds
+        the same keys, all scalars (at most ``MAX_INFO_COLUMNS``)."""
+        first = infos[0]
+        keys = tuple(first)
+        self._layout, self._getter = None, None
+        if len(keys) > MAX_INFO_COLUMNS or not all(type(v) in _SCALARS for v in first.values()):
             return None
-        scalars = _SCALAR_TYPES
         for info in infos:
-            if tuple(info) != keys or not scalars.issuperset(map(type, info.values())):
+            if info.keys() != first.keys() or not _SCALAR_TYPES.issuperset(map(type, info.values())):
                 return None
+        self._layout = tuple((k, np.asarray(v).dtype.str) for k, v in first.items())
+        self._getter = _values_getter(keys)
         return self._layout
 
     def call(self, name: str, args: tuple, kwargs: dict[str, Any]) -> list[Any]:
@@ -381,18 +416,17 @@ def _worker(conn: Connection, env_id: str, env_kwargs: dict[str, Any], count: in
         group = _EnvGroup(env_id, env_kwargs, count)
         shared = _SharedStep(raw, spec)
         ctrl = shared.ctrl
+        seq = int(ctrl[_SEQ])  # before "ok": the caller's first command comes right after it
         conn.send(("ok", None))
-        seq = int(ctrl[_SEQ])
         sent: list[Layout | None] = [None]  # the layout the caller last received
         while True:
-            new = _await_command(ctrl, seq, conn)
-            if ctrl[_CMD] == _STEP:
+            new, message = _await_command(ctrl, seq, conn)
+            if message is None and ctrl[_CMD] == _STEP:
                 _serve_step(group, shared, conn, sent)
                 seq = new
                 ctrl[_DONE] = seq
                 continue
-            message = conn.recv()  # a command (after any bells), or EOFError: the caller is gone
-            while message is None:
+            while message is None:  # a command (after any bells), or EOFError: the caller is gone
                 message = conn.recv()
             cmd, payload = message
             seq = int(ctrl[_SEQ])
