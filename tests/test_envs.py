@@ -155,6 +155,45 @@ def test_collision_with_an_obstacle_on_a_link(mode: str, link: str) -> None:
     env.close()
 
 
+def test_replay_collisions_brings_a_collision_scene_back_once() -> None:
+    env = UR5eReachObstacles(mode="kinematic", replay_collisions=1.0)
+    q0 = np.array(START_Q) + 0.01
+    obstacles = _obstacle_on(env, "forearm_link", q0)
+    target = np.array([0.4, -0.4, 0.3])
+    env.reset(seed=0, options={"q": q0, "target": target, "obstacles": obstacles})
+    _, _, terminated, _, info = env.step(np.zeros(6))
+    assert info["collision"] and terminated
+    env.reset()  # replays the scene: start pose, target and obstacles
+    np.testing.assert_array_equal(env.q, q0)
+    np.testing.assert_array_equal(env.target, target)
+    assert env.obstacles == obstacles
+    env.reset()  # replayed once: a fresh scene now
+    assert not np.array_equal(env.target, target)
+    env.reset(seed=1, options={"q": q0, "target": target, "obstacles": obstacles})
+    env.step(np.zeros(6))
+    env.reset(seed=2)  # a seeded reset empties the store (a run is reproducible from it)
+    assert not np.array_equal(env.target, target)
+    env.close()
+
+
+def test_evaluation_turns_training_only_settings_off() -> None:
+    from ippo_ctrl.rl.evaluate import EvalConfig, eval_env_kwargs
+
+    class _Trained:
+        env_id = "ippo_ctrl/UR5eReachObstacles-v0"
+
+        def __init__(self) -> None:
+            self.env_kwargs = {"mode": "kinematic", "replay_collisions": 0.5, "start_noise_rad": 0.3}
+
+    assert eval_env_kwargs(_Trained(), EvalConfig()) == {  # type: ignore[arg-type]
+        "mode": "kinematic",
+        "replay_collisions": 0.0,
+        "start_noise_rad": 0.0,
+    }
+    asked = EvalConfig(env_kwargs={"start_noise_rad": 0.1})
+    assert eval_env_kwargs(_Trained(), asked)["start_noise_rad"] == 0.1  # type: ignore[arg-type]
+
+
 @pytest.mark.parametrize("mode", MODES)
 def test_no_collision_with_obstacles_away(mode: str) -> None:
     env = UR5eReachObstacles(mode=mode)

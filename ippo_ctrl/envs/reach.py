@@ -53,6 +53,7 @@ a scene by hand (each key optional; the rest is drawn as usual).
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Mapping
@@ -75,6 +76,10 @@ from ippo_ctrl.shapes import Sphere
 MODES = ("physics", "kinematic")
 ACTION_MODES = ("delta", "absolute")
 RESET_OPTIONS = ("q", "target", "obstacles")
+#: Settings that only shape training and are reset to their defaults for evaluation.
+TRAINING_ONLY: dict[str, Any] = {"start_noise_rad": 0.0, "replay_collisions": 0.0}
+#: How many collision scenes ``replay_collisions`` keeps.
+REPLAY_SCENES = 64
 _D_OBS_START = observation_size(0)  # the observation's d_obs values start here
 
 
@@ -105,6 +110,12 @@ class ReachConfig:
         obstacle_features: ``"distance"`` (the paper's ``d_obs``, 16 + n values) or ``"geometry"`` (also
             each obstacle's position relative to the nearest link point and to the TCP, 16 + 7 n values; see
             :mod:`ippo_ctrl.features`).
+        replay_collisions: Probability that a reset without options replays a scene (start pose, target,
+            obstacles) whose episode had a collision, instead of drawing a new one: the last
+            ``REPLAY_SCENES`` such scenes are kept, each replayed once (a collision adds it again). A
+            training device (the hard scenes are a small share of the steps otherwise); evaluation turns it
+            off (:data:`TRAINING_ONLY`), and a reset with a seed empties the store, so that runs stay
+            reproducible from any seeded reset. 0 by default.
     """
 
     n_obstacles: int = 0
@@ -123,6 +134,7 @@ class ReachConfig:
     robot: str = "ur5e"
     shield: bool = False
     obstacle_features: str = "distance"
+    replay_collisions: float = 0.0
 
     def __post_init__(self) -> None:
         _validate.known_name(self.mode, MODES, "mode")
@@ -137,6 +149,10 @@ class ReachConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
                 raise ConfigurationError(f"ReachConfig.{name} must be a finite number > 0. Got: {value!r}")
+        if not (isinstance(self.replay_collisions, int | float) and 0.0 <= self.replay_collisions <= 1.0):
+            raise ConfigurationError(
+                f"ReachConfig.replay_collisions must be in [0, 1]. Got: {self.replay_collisions!r}"
+            )
         if not (isinstance(self.start_noise_rad, int | float) and 0.0 <= self.start_noise_rad <= math.pi):
             raise ConfigurationError(f"ReachConfig.start_noise_rad must be in [0, pi]. Got: {self.start_noise_rad!r}")
         if not isinstance(self.reward, RewardConfig):
@@ -146,6 +162,23 @@ class ReachConfig:
                 f"physics steps longer than 0.05 s are unstable: dt_s / substeps must be <= 0.05 s. "
                 f"Got: {self.dt_s} / {self.substeps}"
             )
+
+
+@functools.cache
+def shared_robot(name: str) -> RobotModel:
+    """The envs' :class:`RobotModel` of robot ``name``: one per process, shared by every env in it.
+
+    Every query runs forward kinematics from the joint positions it is given, so envs stepped one after
+    another never see each other's state; ``robot.data`` holds whichever query ran last. Sharing keeps the
+    data that many env copies in one process touch every step small (``benchmarks/bench_env.py``: env copies
+    in one process step slower than one env alone as their data outgrows the core's caches)."""
+    return RobotModel.from_name(name)
+
+
+@functools.cache
+def _shared_structure(name: str) -> CollisionModel:
+    """The obstacle-free :class:`CollisionModel` (table and self pairs) of :func:`shared_robot`, shared alike."""
+    return CollisionModel(shared_robot(name))
 
 
 def _bounds(robot: RobotModel, n_obstacles: int, obstacle_features: str) -> tuple[np.ndarray, np.ndarray]:
@@ -168,7 +201,8 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         mode: ``"physics"`` or ``"kinematic"``.
         action_mode: ``"delta"`` or ``"absolute"``.
         max_delta_rad, a_max_rad, dt_s, substeps, solver_iterations, episode_steps, success_threshold_m,
-        terminate_on_collision, start_noise_rad, robot, shield, obstacle_features: See :class:`ReachConfig`.
+        terminate_on_collision, start_noise_rad, robot, shield, obstacle_features, replay_collisions: See
+            :class:`ReachConfig`.
         reward: ``"paper"``, ``"authors"``, a :class:`ippo_ctrl.reward.RewardConfig` or a mapping of its fields.
         render_size: Image size (width, height) [pixels] for ``"rgb_array"``.
     """
@@ -195,6 +229,7 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         robot: str = "ur5e",
         shield: bool = False,
         obstacle_features: str = "distance",
+        replay_collisions: float = 0.0,
         render_size: tuple[int, int] = (480, 360),
     ) -> None:
         if render_mode is not None:
@@ -217,13 +252,14 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
             robot=robot,
             shield=shield,
             obstacle_features=obstacle_features,
+            replay_collisions=replay_collisions,
         )
         if len(render_size) != 2 or min(render_size) < 1:
             raise ConfigurationError(f"render_size must be (width, height) >= 1 pixel. Got: {render_size!r}")
         self.render_size = (int(render_size[0]), int(render_size[1]))
         self.metadata = {**self.metadata, "render_fps": 1.0 / cfg.dt_s}
 
-        self.robot = RobotModel.from_name(cfg.robot)
+        self.robot = shared_robot(cfg.robot)
         nq = self.robot.nq
         limits = self.robot.limits
         self._lower, self._upper = limits.lower.copy(), limits.upper.copy()
@@ -236,11 +272,11 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         self._sampler = SceneSampler(self.robot, n_obstacles=cfg.n_obstacles, q_start=START_Q)
         # Until the first reset, the obstacles wait far from the robot.
         parked = [Sphere(np.array([10.0, 10.0 + i, 10.0]), self._sampler.region.radius) for i in range(cfg.n_obstacles)]
-        self._collision = CollisionModel(self.robot, parked)
+        self._collision = CollisionModel(self.robot, parked) if cfg.n_obstacles else _shared_structure(cfg.robot)
         self._features = Features(self.robot, self._collision if cfg.n_obstacles else None, cfg.obstacle_features)
         self._reward = cfg.reward
         # The reward's table and self clearance term, and the shield, need those pairs alone (no obstacles).
-        self._structure = CollisionModel(self.robot) if cfg.reward.w_clearance or cfg.shield else None
+        self._structure = _shared_structure(cfg.robot) if cfg.reward.w_clearance or cfg.shield else None
 
         bound = 1.0 if cfg.action_mode == "delta" else cfg.a_max_rad
         self.action_space = spaces.Box(-bound, bound, shape=(nq,), dtype=np.float32)
@@ -259,6 +295,9 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         self._target = np.zeros(3)
         self._obs64 = np.zeros(self._obs_size)
         self._steps = 0
+        self._start = self._q.copy()  # the episode's start pose
+        self._kept = False
+        self._replay: list[tuple[np.ndarray, np.ndarray, tuple[Sphere, ...]]] = []  # collision scenes
 
     # -- construction helpers ---------------------------------------------------------------------------------
 
@@ -302,7 +341,12 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         if unknown:
             raise InvalidInputError(f"unknown reset options {unknown}. Expected some of: {', '.join(RESET_OPTIONS)}")
         cfg, rng = self.config, self.np_random
+        if seed is not None:
+            self._replay.clear()
         scene = self._sampler.sample(rng)
+        if not options and self._replay and cfg.replay_collisions and rng.random() < cfg.replay_collisions:
+            q_start, replay_target, replay_obstacles = self._replay.pop(int(rng.integers(len(self._replay))))
+            options = {"q": q_start, "target": replay_target, "obstacles": replay_obstacles}
         target = _validate.vector(options["target"], 3, "options['target']") if "target" in options else scene.target
         obstacles = tuple(options["obstacles"]) if "obstacles" in options else scene.obstacles
         if len(obstacles) != cfg.n_obstacles:
@@ -311,6 +355,8 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
             self._collision.set_obstacles(obstacles)
         q0 = self.robot.check_q(options["q"], "options['q']").copy() if "q" in options else self._start_pose(rng)
 
+        self._start = q0.copy()
+        self._kept = False  # whether this episode's scene is in the replay store
         self._target = target.copy()
         self._steps = 0
         collision = None  # kinematic: from Coal, in _observe
@@ -357,6 +403,10 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         clearance = self._structure.min_distance(q_new) if self._structure is not None else math.inf
         reward = reach_reward(info["error"], d_obs, info["collision"], self._reward, clearance)
         terminated = info["is_success"] or (cfg.terminate_on_collision and info["collision"])
+        if info["collision"] and cfg.replay_collisions and not self._kept:
+            self._replay.append((self._start, self._target.copy(), self.obstacles))
+            del self._replay[:-REPLAY_SCENES]
+            self._kept = True
         truncated = self._steps >= cfg.episode_steps and not terminated
         if self.render_mode == "human":
             self.render()

@@ -82,6 +82,17 @@ class EvalConfig:
             raise ConfigurationError(f"EvalConfig.thresholds_mm must be positive. Got: {self.thresholds_mm}")
 
 
+def eval_env_kwargs(policy: Evaluable, config: EvalConfig) -> dict[str, Any]:
+    """The env settings the protocol runs with: the policy's, with the reaching envs' training-only settings
+    (perturbed starts, replayed scenes: :data:`ippo_ctrl.envs.reach.TRAINING_ONLY`) off, then ``config``'s."""
+    kwargs = dict(policy.env_kwargs)
+    if (config.env_id or policy.env_id).startswith("ippo_ctrl/"):
+        from ippo_ctrl.envs.reach import TRAINING_ONLY
+
+        kwargs.update({key: value for key, value in TRAINING_ONLY.items() if key in kwargs})
+    return {**kwargs, **config.env_kwargs}
+
+
 def run_episodes(policy: Evaluable, config: EvalConfig) -> list[dict[str, Any]]:
     """Roll the deterministic policy out; per episode the error trace [m] and the step of the first collision."""
     import gymnasium as gym
@@ -89,8 +100,7 @@ def run_episodes(policy: Evaluable, config: EvalConfig) -> list[dict[str, Any]]:
     import ippo_ctrl  # noqa: F401  (registers the env ids)
 
     env_id = config.env_id or policy.env_id
-    kwargs = {**policy.env_kwargs, **config.env_kwargs}
-    env = gym.make(env_id, **kwargs)
+    env = gym.make(env_id, **eval_env_kwargs(policy, config))
     if env.observation_space.shape != (policy.observation_size,):
         raise ConfigurationError(
             f"policy expects {policy.observation_size} observation values; {env_id} gives {env.observation_space.shape}"
@@ -205,7 +215,7 @@ def evaluate(
     episodes = run_episodes(policy, config)
     result = score(episodes, config.thresholds_mm)
     result["env_id"] = config.env_id or policy.env_id
-    result["env_kwargs"] = {**policy.env_kwargs, **config.env_kwargs}
+    result["env_kwargs"] = eval_env_kwargs(policy, config)
     result["seeds"] = [config.seed, config.seed + config.episodes - 1]
     result["wall_time_s"] = time.perf_counter() - start
     if out is not None:
