@@ -148,3 +148,14 @@ def test_exported_policy_matches_the_actor_and_checks_its_input(tmp_path: Path) 
     assert [row["threshold_mm"] for row in result["thresholds"]] == list(THRESHOLDS_MM)
     assert rates == sorted(rates)  # a wider threshold never succeeds less
     assert result["episodes"] == 4 and (tmp_path / "eval" / "eval.png").is_file()
+
+
+def test_the_number_of_env_processes_does_not_change_what_is_learned(tmp_path: Path) -> None:
+    """Env i gets seed i wherever it is stepped, so one process and two (this one and a worker, through the
+    vector env's shared memory) train to the same parameters."""
+    for workers in (1, 2):
+        Trainer(small_config(total_steps=4096, num_workers=workers), tmp_path / f"w{workers}").train(progress=False)
+    a, b = _weights(tmp_path / "w1"), _weights(tmp_path / "w2")
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key

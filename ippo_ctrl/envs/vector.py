@@ -16,7 +16,9 @@ the caller naps in short steps, and a worker sleeps on its pipe until the caller
 (while the caller trains) costs no CPU, also not to the processes it would otherwise wake and displace.
 
 Measured against the pipe messages of the previous version, side by side (2026-12-18): kinematic obstacles
-env, 32 envs, 0.89x -> 1.13x one env; physics reach env, 16 envs, 1.26x -> 1.48x.
+env, 32 envs, 0.89x -> 1.13x one env; physics reach env, 16 envs, 1.26x -> 1.48x. The envs of one process
+also share their robot model (:func:`ippo_ctrl.envs.reach.shared_robot`), which keeps the data many copies
+touch per step smaller.
 
 Episodes reset in the step they end (Gymnasium's ``AutoresetMode.SAME_STEP``, as in stable-baselines3):
 the returned observation is the new episode's first, ``infos["final_obs"]`` / ``infos["final_info"]`` hold
