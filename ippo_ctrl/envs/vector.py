@@ -35,7 +35,6 @@ import multiprocessing as mp
 import operator
 import os
 import sys
-import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
@@ -95,14 +94,6 @@ MAX_NAP_S = 0.002
 #: How long a sleeping worker waits on its pipe before it looks at its sequence number again [s]: a safety
 #: net only, every command rings it.
 SLEEP_CHECK_S = 0.05
-_fence_lock = threading.Lock()
-
-
-def _fence() -> None:
-    """A full memory barrier (taking a lock is an atomic read-modify-write): a store before it is seen by the
-    other process before a load after it reads, which the sleep handshake below needs."""
-    with _fence_lock:
-        pass
 
 
 _yield = getattr(os, "sched_yield", lambda: None)
@@ -139,9 +130,16 @@ class _SharedStep:
 
     The table is (k, 3 + MAX_INFO_COLUMNS) float64: reward, terminated, truncated, then the group's scalar
     info values in the order of its layout. Both processes build the same views from the same ``spec``.
+
+    Every write of a control word happens under ``lock``, a lock both processes share, and so does the read
+    that a side acts on (a waiting side may look without it first). Its acquire and release order memory on
+    any CPU: what one side wrote into the arrays before it moved a sequence number is there for the other
+    side once it has read that number under the lock (plain loads and stores would give that on x86, not on
+    ARM). Uncontended, taking it is an atomic instruction, no system call.
     """
 
-    def __init__(self, raw: Any, spec: tuple) -> None:
+    def __init__(self, raw: Any, spec: tuple, lock: Any) -> None:
+        self.lock = lock
         k, obs_shape, obs_dtype, act_shape, act_dtype = spec
         buf = memoryview(raw).cast("B")
         offset = 0
@@ -159,6 +157,33 @@ class _SharedStep:
         self.obs = take((k, *obs_shape), obs_dtype)
         self.actions = take((k, *act_shape), act_dtype)
 
+    def get(self, index: int) -> int:
+        with self.lock:
+            return int(self.ctrl[index])
+
+    def signal(self, cmd: int) -> tuple[int, bool]:
+        """The caller: post command ``cmd`` under the next sequence number; returns it and whether the worker
+        sleeps on its pipe (then it needs a ring)."""
+        with self.lock:
+            ctrl = self.ctrl
+            ctrl[_CMD] = cmd
+            seq = int(ctrl[_SEQ]) + 1
+            ctrl[_SEQ] = seq
+            return seq, bool(ctrl[_ASLEEP])
+
+    def finish(self, seq: int, flags: int) -> None:
+        """The worker: command ``seq`` is done, with result ``flags``."""
+        with self.lock:
+            self.ctrl[_FLAGS] = flags
+            self.ctrl[_DONE] = seq
+
+    def sleep(self, asleep: bool) -> int:
+        """The worker: say whether it sleeps on its pipe; returns the caller's sequence number, read in the same
+        step (so a command posted before cannot be missed, and one posted after sees the flag)."""
+        with self.lock:
+            self.ctrl[_ASLEEP] = int(asleep)
+            return int(self.ctrl[_SEQ])
+
     @staticmethod
     def nbytes(spec: tuple) -> int:
         k, obs_shape, obs_dtype, act_shape, act_dtype = spec
@@ -171,60 +196,62 @@ class _SharedStep:
         return sum(_aligned(count * np.dtype(dtype).itemsize) for count, dtype in sizes)
 
 
-def _await_change(ctrl: np.ndarray, index: int, old: int, check: Any = None) -> int:
-    """Wait until ``ctrl[index] != old`` and return the new value: spin for ``SPIN_S``, then nap, calling
-    ``check()`` after each nap (it returns True to stop waiting; then the old value comes back)."""
-    value = int(ctrl[index])
+def _spin(shared: _SharedStep, index: int, old: int) -> int:
+    """Control word ``index`` once it differs from ``old``, or ``old`` after ``SPIN_S`` of looking (yielding
+    the CPU every 50 looks). It looks without the lock and reads the new value again under it, which orders
+    what comes after (the other side moved the word under the lock, after writing its arrays)."""
+    deadline = time.perf_counter() + SPIN_S
+    ctrl = shared.ctrl
+    while True:
+        for _ in range(50):
+            if ctrl[index] != old:
+                return shared.get(index)
+        if time.perf_counter() >= deadline:
+            return old
+        _yield()
+
+
+def _await_change(shared: _SharedStep, index: int, old: int, check: Callable[[], bool] | None = None) -> int:
+    """Wait until control word ``index`` differs from ``old`` and return it: spin for ``SPIN_S``, then nap,
+    calling ``check()`` after each nap (it returns True to stop waiting; then the old value comes back)."""
+    value = _spin(shared, index, old)
     if value != old:
         return value
-    deadline = time.perf_counter() + SPIN_S
-    while time.perf_counter() < deadline:
-        for _ in range(50):
-            value = int(ctrl[index])
-            if value != old:
-                return value
-        _yield()
     nap = NAP_S
     while True:
         time.sleep(nap)
         nap = min(2.0 * nap, MAX_NAP_S)
-        value = int(ctrl[index])
-        if value != old:
-            return value
+        if shared.ctrl[index] != old:
+            return shared.get(index)
         if check is not None and check():
             return old
 
 
-def _await_command(ctrl: np.ndarray, seq: int, conn: Connection) -> tuple[int, Any]:
+def _await_command(shared: _SharedStep, seq: int, conn: Connection) -> tuple[int, Any]:
     """The worker's wait for the caller's next sequence number after ``seq``: spin for ``SPIN_S``, then sleep
-    on the pipe. Handshake: the worker sets ``_ASLEEP``, then reads the number; the caller sets the number,
-    then reads ``_ASLEEP`` and rings (a fence on each side keeps both from missing the other's store). A bell
+    on the pipe. Handshake: the worker sets ``_ASLEEP`` and reads the number in one step under the shared
+    lock; the caller sets the number and reads ``_ASLEEP`` in one step, and rings if it was set. A bell
     that arrives after the worker already woke stays in the pipe and is read here the next time (or skipped
     by the command reader). Returns the new number and a command already read from the pipe, if any (never
     expected before the number moves, but not lost if it comes). EOFError: the caller is gone."""
-    deadline = time.perf_counter() + SPIN_S
-    while time.perf_counter() < deadline:
-        for _ in range(50):
-            value = int(ctrl[_SEQ])
-            if value != seq:
-                return value, None
-        _yield()
-    ctrl[_ASLEEP] = 1
-    _fence()
+    value = _spin(shared, _SEQ, seq)
+    if value != seq:
+        return value, None
+    value = shared.sleep(True)
     try:
         while True:
-            value = int(ctrl[_SEQ])
             if value != seq:
                 return value, None
             if conn.poll(SLEEP_CHECK_S):
-                value = int(ctrl[_SEQ])
+                value = shared.get(_SEQ)
                 if value != seq:
                     return value, None
                 message = conn.recv()  # a bell from an earlier wake (or EOFError)
                 if message is not None:
-                    return int(ctrl[_SEQ]), message
+                    return shared.get(_SEQ), message
+            value = shared.get(_SEQ)
     finally:
-        ctrl[_ASLEEP] = 0
+        shared.sleep(False)
 
 
 # -- infos ------------------------------------------------------------------------------------------------------
@@ -395,43 +422,43 @@ class _EnvGroup:
             env.close()
 
 
-def _serve_step(group: _EnvGroup, shared: _SharedStep, conn: Connection, sent: list[Layout | None]) -> None:
-    """One step of the worker's group through the shared block; extras and errors go over the pipe."""
+def _serve_step(group: _EnvGroup, shared: _SharedStep, conn: Connection, sent: list[Layout | None]) -> int:
+    """One step of the worker's group through the shared block; extras and errors go over the pipe. Returns
+    the result flags."""
     try:
         result = group.step_into(shared.actions, shared.obs, shared.table)
     except Exception:
-        shared.ctrl[_FLAGS] = _ERROR
         conn.send(("error", traceback.format_exc()))
-        return
+        return _ERROR
     if result.layout is not None and result.layout == sent[0] and not result.finals:
-        shared.ctrl[_FLAGS] = 0
-        return
+        return 0
     sent[0] = result.layout
-    shared.ctrl[_FLAGS] = _EXTRAS
     conn.send(("ok", result))
+    return _EXTRAS
 
 
-def _worker(conn: Connection, env_id: str, env_kwargs: dict[str, Any], count: int, raw: Any, spec: tuple) -> None:
+def _worker(
+    conn: Connection, env_id: str, env_kwargs: dict[str, Any], count: int, raw: Any, spec: tuple, lock: Any
+) -> None:
     limit_threads()
     group = None
     try:
         group = _EnvGroup(env_id, env_kwargs, count)
-        shared = _SharedStep(raw, spec)
-        ctrl = shared.ctrl
-        seq = int(ctrl[_SEQ])  # before "ok": the caller's first command comes right after it
+        shared = _SharedStep(raw, spec, lock)
+        seq = shared.get(_SEQ)  # before "ok": the caller's first command comes right after it
         conn.send(("ok", None))
         sent: list[Layout | None] = [None]  # the layout the caller last received
         while True:
-            new, message = _await_command(ctrl, seq, conn)
-            if message is None and ctrl[_CMD] == _STEP:
-                _serve_step(group, shared, conn, sent)
+            new, message = _await_command(shared, seq, conn)
+            if message is None and shared.get(_CMD) == _STEP:
+                flags = _serve_step(group, shared, conn, sent)
                 seq = new
-                ctrl[_DONE] = seq
+                shared.finish(seq, flags)
                 continue
             while message is None:  # a command (after any bells), or EOFError: the caller is gone
                 message = conn.recv()
             cmd, payload = message
-            seq = int(ctrl[_SEQ])
+            seq = shared.get(_SEQ)
             try:
                 if cmd == "reset":
                     result: Any = group.reset(*payload)
@@ -439,16 +466,16 @@ def _worker(conn: Connection, env_id: str, env_kwargs: dict[str, Any], count: in
                     result = group.call(*payload)
                 elif cmd == "close":
                     group.close()
-                    ctrl[_DONE] = seq
+                    shared.finish(seq, 0)
                     conn.send(("ok", None))
                     return
                 else:
                     raise ValueError(f"unknown command {cmd!r}")
             except Exception:
-                ctrl[_DONE] = seq
+                shared.finish(seq, _ERROR)
                 conn.send(("error", traceback.format_exc()))
                 continue
-            ctrl[_DONE] = seq
+            shared.finish(seq, 0)
             conn.send(("ok", result))
     except (EOFError, KeyboardInterrupt):
         pass
@@ -546,14 +573,15 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
             with _single_threaded_environ():  # a spawned worker (or the forkserver) starts with these set
                 for k in sizes[1:]:
                     spec = (k, self._obs_shape, self._obs_dtype.str, self._act_shape, act_dtype.str)
-                    raw = ctx.RawArray("b", _SharedStep.nbytes(spec))
+                    raw, lock = ctx.RawArray("b", _SharedStep.nbytes(spec)), ctx.Lock()
                     parent, child = ctx.Pipe()
-                    proc = ctx.Process(target=_worker, args=(child, env_id, kwargs, k, raw, spec), daemon=True)
+                    args = (child, env_id, kwargs, k, raw, spec, lock)
+                    proc = ctx.Process(target=_worker, args=args, daemon=True)
                     proc.start()
                     child.close()
                     self._conns.append(parent)
                     self._procs.append(proc)
-                    self._shared.append(_SharedStep(raw, spec))
+                    self._shared.append(_SharedStep(raw, spec, lock))
                     self._layouts.append(None)
             self._gather()
         except Exception:
@@ -586,12 +614,8 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
 
     def _signal(self, w: int, cmd: int) -> int:
         """Bump worker ``w``'s sequence number with command ``cmd``; returns the new number."""
-        ctrl = self._shared[w].ctrl
-        ctrl[_CMD] = cmd
-        seq = int(ctrl[_SEQ]) + 1
-        ctrl[_SEQ] = seq
-        _fence()
-        if ctrl[_ASLEEP]:
+        seq, asleep = self._shared[w].signal(cmd)
+        if asleep:
             with contextlib.suppress(OSError):  # a worker that is gone is reported by whoever waits for it
                 self._conns[w].send(None)  # ring
         return seq
@@ -617,13 +641,13 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
     def _await_step(self, w: int, seq: int) -> _GroupResult | None:
         """Wait for worker ``w`` to finish step ``seq``; its extras (or None), or :class:`WorkerError`."""
         shared, proc = self._shared[w], self._procs[w]
-        done = int(shared.ctrl[_DONE])
+        done = shared.get(_DONE)
         while done != seq:
-            seen = _await_change(shared.ctrl, _DONE, done, lambda: proc.exitcode is not None)
+            seen = _await_change(shared, _DONE, done, lambda: proc.exitcode is not None)
             if seen == done:
                 raise WorkerError(f"a worker process ended unexpectedly (exit code {proc.exitcode})")
             done = seen
-        flags = int(shared.ctrl[_FLAGS])
+        flags = shared.get(_FLAGS)
         if flags == _ERROR:
             raise WorkerError(f"an env in a worker raised:\n{self._conns[w].recv()[1]}")
         if flags == _EXTRAS:
