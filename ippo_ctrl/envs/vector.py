@@ -496,7 +496,7 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
 
     Args:
         env_id: A registered id, e.g. ``"ippo_ctrl/UR5eReach-v0"``.
-        num_envs: Number of envs; a multiple of ``num_processes``.
+        num_envs: Number of envs, at least ``num_processes``.
         num_processes: Processes that step envs: this one plus ``num_processes - 1`` workers. Use the number
             of cores; 1 steps every env here.
         env_kwargs: Keyword arguments for ``gymnasium.make(env_id, ...)``.
@@ -504,8 +504,9 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
             from a clean process, which stays safe when this one already runs torch threads.
         local_envs: Envs stepped in this process (default: an equal share, ``num_envs // num_processes``);
             the workers split the rest evenly. This process also does the caller's work between steps (a
-            policy's forward pass, the vector step's own bookkeeping), so a smaller share here can keep the
-            workers from waiting on it.
+            policy's forward pass, the vector step's own bookkeeping); where that is large, a smaller share
+            here keeps the workers from waiting on it. In bench_env's bare loop (64 kinematic envs) an equal
+            share was fastest: 28 or fewer here gave 1.04x one env or less, against 1.15x.
 
     The envs are numbered by group: this process's first, then each worker's.
     """
