@@ -400,7 +400,12 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         info["shielded"] = shielded
         self._steps += 1
         d_obs = self._obs64[_D_OBS_START : _D_OBS_START + cfg.n_obstacles].tolist()
-        clearance = self._structure.min_distance(q_new) if self._structure is not None else math.inf
+        if self._structure is None:
+            clearance = math.inf
+        elif self._structure is self._collision:  # no obstacles: _observe just measured the same pairs at q_new
+            clearance = info["min_clearance"]
+        else:
+            clearance = self._structure.min_distance(q_new)
         reward = reach_reward(info["error"], d_obs, info["collision"], self._reward, clearance)
         terminated = info["is_success"] or (cfg.terminate_on_collision and info["collision"])
         if info["collision"] and cfg.replay_collisions and not self._kept:

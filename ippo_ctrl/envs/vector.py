@@ -401,7 +401,7 @@ class _EnvGroup:
         first = infos[0]
         keys = tuple(first)
         self._layout, self._getter = None, None
-        if len(keys) > MAX_INFO_COLUMNS or not all(type(v) in _SCALARS for v in first.values()):
+        if len(keys) > MAX_INFO_COLUMNS:
             return None
         for info in infos:
             if info.keys() != first.keys() or not _SCALAR_TYPES.issuperset(map(type, info.values())):
@@ -639,8 +639,9 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
             raise
         return [mine, *self._gather()]
 
-    def _await_step(self, w: int, seq: int) -> _GroupResult | None:
-        """Wait for worker ``w`` to finish step ``seq``; its extras (or None), or :class:`WorkerError`."""
+    def _await_step(self, w: int, seq: int) -> _GroupResult:
+        """Wait for worker ``w`` to finish step ``seq``; its result (extras from the pipe where it sent any), or
+        :class:`WorkerError`."""
         shared, proc = self._shared[w], self._procs[w]
         done = shared.get(_DONE)
         while done != seq:
@@ -711,10 +712,7 @@ class BatchedVectorEnv(gym.vector.VectorEnv):
             raise error
         layout = parts[0].layout
         if layout is not None and all(p.layout == layout for p in parts):
-            infos: dict[str, Any] = {}
-            for j, (key, dtype) in enumerate(layout, start=3):
-                infos[key] = table[:, j].astype(dtype)
-                infos[f"_{key}"] = np.ones(n, dtype=bool)
+            infos = _group_infos(parts[0], table)  # one layout: the whole table at once
         else:
             infos = _concatenate_infos(
                 [_group_infos(p, table[rows]) for p, rows in zip(parts, groups, strict=True)], self._sizes
