@@ -10,8 +10,9 @@ For each env and mode:
   (:class:`ippo_ctrl.envs.BatchedVectorEnv`), counted as env steps (``num_envs`` per vector step), and its ratio
   to single; ``vectorised_2_processes`` repeats the best of them;
 * the same ``BatchedVectorEnv`` with every env in this process (``num_processes=1``), and the two-process
-  ratio to it: what the second process adds to the same envs (many env copies in one process step slower
-  than one env alone, which keeps its data in the core's caches);
+  ratio to it: what the second process adds to the same envs. Its ratio to single is what the batched step
+  alone gives (a group of reaching envs steps in one ``UR5eReachEnv.step_batch`` call; more envs per call
+  share more of the arithmetic, while their data outgrows the core's caches);
 * for reference, Gymnasium's ``AsyncVectorEnv`` with two processes (one env each).
 
 Actions are seeded uniform random (delta mode); episodes that end are reset, and resets count in the time,

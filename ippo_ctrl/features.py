@@ -94,6 +94,26 @@ def assemble(
     return np.array(values)
 
 
+def assemble_rows(
+    q: np.ndarray, ee: np.ndarray, target: np.ndarray, *extra: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`assemble` of many configurations at once: row ``i`` of the result equals ``assemble(q[i], ee[i],
+    target[i], d_obs[i])`` exactly (the same operations in the same order).
+
+    Args:
+        q, ee, target: Shapes (n, 6), (n, 3), (n, 3).
+        extra: What follows the base values, in order: ``d_obs`` (n, n_obstacles), then, for the geometry
+            state, the six values per obstacle (n, 6 n_obstacles).
+
+    Returns:
+        The observations (n, size), float64, and the errors ``|target - ee|`` (n,) [m].
+    """
+    delta = target - ee
+    dx, dy, dz = delta.T
+    error = np.sqrt(dx * dx + dy * dy + dz * dz)
+    return np.concatenate([q, ee, target, error[:, None], delta, *extra], axis=1), error
+
+
 class Features:
     """Computes the observation at a joint configuration for a target (and the collision model's obstacles).
 

@@ -26,6 +26,8 @@ import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
+import numpy as np
+
 from ippo_ctrl import _validate
 from ippo_ctrl.exceptions import ConfigurationError
 
@@ -122,4 +124,34 @@ def reach_reward(
         value -= config.w_clearance * max(0.0, 1.0 - clearance / config.d_max)
     if contact:
         value -= config.contact_penalty
+    return value
+
+
+def reach_rewards(
+    error: np.ndarray,
+    d_obs: np.ndarray,
+    contact: np.ndarray,
+    config: RewardConfig = RewardConfig(),
+    clearance: np.ndarray | float = math.inf,
+) -> np.ndarray:
+    """:func:`reach_reward` of many steps at once, equal to it value for value (the same operations in the
+    same order; the logarithm is ``math.log``'s).
+
+    Args:
+        error: Shape (n,) [m].
+        d_obs: Shape (n, n_obstacles) [m]; (n, 0) without obstacles.
+        contact: Shape (n,), bool.
+        config: The constants.
+        clearance: Shape (n,) or one value [m].
+    """
+    e2 = error * error
+    logs = np.fromiter(map(math.log, (e2 + config.tau_e).tolist()), dtype=float, count=len(e2))
+    penalty = np.zeros_like(e2)
+    for column in (1.0 - d_obs / config.d_max).T:  # summed one obstacle after another, like the sum() above
+        penalty = penalty + np.maximum(column, 0.0)
+    value = -(config.w1 * e2 + logs + config.w2 * penalty)
+    if config.w_clearance:
+        value = value - config.w_clearance * np.maximum(1.0 - np.asarray(clearance) / config.d_max, 0.0)
+    if config.contact_penalty:
+        value = np.where(contact, value - config.contact_penalty, value)
     return value

@@ -56,9 +56,9 @@ from __future__ import annotations
 import functools
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -66,8 +66,15 @@ from gymnasium import spaces
 
 from ippo_ctrl import _validate
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError
-from ippo_ctrl.features import ERROR_INDEX, GEOMETRY_VALUES, OBSTACLE_FEATURES, Features, observation_size
-from ippo_ctrl.reward import RewardConfig, reach_reward, reward_config
+from ippo_ctrl.features import (
+    ERROR_INDEX,
+    GEOMETRY_VALUES,
+    OBSTACLE_FEATURES,
+    Features,
+    assemble_rows,
+    observation_size,
+)
+from ippo_ctrl.reward import RewardConfig, reach_reward, reach_rewards, reward_config
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.scene import START_Q, SceneSampler
@@ -192,6 +199,59 @@ def _bounds(robot: RobotModel, n_obstacles: int, obstacle_features: str) -> tupl
     return np.array(low, dtype=np.float32), np.array(high, dtype=np.float32)
 
 
+class StepBatch(NamedTuple):
+    """What :meth:`UR5eReachEnv.step_batch` returns: row ``i`` of each array is env ``i``'s step."""
+
+    obs: np.ndarray  #: (n, observation size), float32
+    reward: np.ndarray  #: (n,) float64
+    terminated: np.ndarray  #: (n,) bool
+    truncated: np.ndarray  #: (n,) bool
+    infos: dict[str, np.ndarray]  #: each info key (see the module docstring) -> its values, shape (n,)
+
+
+def _measure(
+    envs: Sequence[UR5eReachEnv], q: np.ndarray, contacts: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Observations (n, size) float64, errors (n,), clearances (n,) and collisions (n,) of ``envs[i]`` at
+    joint positions ``q[i]``; ``contacts`` are the physics' collisions (None: from Coal's clearance).
+
+    Row ``i`` equals ``envs[i].features(q[i], target)`` exactly: the same Pinocchio and Coal queries per env
+    as :class:`ippo_ctrl.features.Features`, then one :func:`ippo_ctrl.features.assemble_rows` for all."""
+    env0 = envs[0]
+    cfg, robot = env0.config, env0.robot
+    n, m = len(envs), cfg.n_obstacles
+    ee = np.empty((n, 3))
+    d_obs = np.empty((n, m))
+    geometry = np.empty((n, GEOMETRY_VALUES * m)) if cfg.obstacle_features == "geometry" and m else None
+    clearance = np.empty(n)
+    for i, env in enumerate(envs):
+        qi, collision = q[i], env._collision
+        if geometry is not None:
+            d, points = collision._obstacle_witnesses(qi)  # runs FK at qi
+            d_obs[i] = d
+            ee[i] = robot.tcp_position_now()
+            centers = np.array([o.center for o in collision.obstacles])
+            geometry[i] = np.hstack([centers - np.array(points), centers - ee[i]]).ravel()
+        else:
+            if m:
+                d_obs[i] = collision._obstacle_distances(qi)  # runs FK at qi
+            else:
+                robot.forward(qi)
+            ee[i] = robot.tcp_position_now()
+        clearance[i] = collision.min_distance(qi)
+    targets = np.array([env._target for env in envs])
+    extra = () if not m else (d_obs,) if geometry is None else (d_obs, geometry)
+    obs64, error = assemble_rows(q, ee, targets, *extra)
+    collided = clearance <= 0.0 if contacts is None else contacts
+    return obs64, error, clearance, collided
+
+
+@functools.cache
+def _interned(config: ReachConfig) -> ReachConfig:
+    """The first-made of the configs equal to ``config``: envs with the same settings share one object."""
+    return config
+
+
 class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
     """Reach a target with the UR5e's TCP (the paper's task; no obstacles by default).
 
@@ -235,24 +295,26 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         if render_mode is not None:
             _validate.known_name(render_mode, self.metadata["render_modes"], "render_mode")
         self.render_mode = render_mode
-        self.config = cfg = ReachConfig(
-            n_obstacles=n_obstacles,
-            mode=mode,
-            action_mode=action_mode,
-            max_delta_rad=max_delta_rad,
-            a_max_rad=a_max_rad,
-            dt_s=dt_s,
-            substeps=substeps,
-            solver_iterations=solver_iterations,
-            episode_steps=episode_steps,
-            success_threshold_m=success_threshold_m,
-            terminate_on_collision=terminate_on_collision,
-            reward=reward_config(reward),
-            start_noise_rad=start_noise_rad,
-            robot=robot,
-            shield=shield,
-            obstacle_features=obstacle_features,
-            replay_collisions=replay_collisions,
+        self.config = cfg = _interned(
+            ReachConfig(
+                n_obstacles=n_obstacles,
+                mode=mode,
+                action_mode=action_mode,
+                max_delta_rad=max_delta_rad,
+                a_max_rad=a_max_rad,
+                dt_s=dt_s,
+                substeps=substeps,
+                solver_iterations=solver_iterations,
+                episode_steps=episode_steps,
+                success_threshold_m=success_threshold_m,
+                terminate_on_collision=terminate_on_collision,
+                reward=reward_config(reward),
+                start_noise_rad=start_noise_rad,
+                robot=robot,
+                shield=shield,
+                obstacle_features=obstacle_features,
+                replay_collisions=replay_collisions,
+            )
         )
         if len(render_size) != 2 or min(render_size) < 1:
             raise ConfigurationError(f"render_size must be (width, height) >= 1 pixel. Got: {render_size!r}")
@@ -416,6 +478,94 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         if self.render_mode == "human":
             self.render()
         return obs, reward, terminated, truncated, info
+
+    @staticmethod
+    def step_batch(envs: Sequence[UR5eReachEnv], actions: np.ndarray) -> StepBatch:
+        """Step every env of ``envs`` at once, env ``i`` with ``actions[i]``: the same result, value for value,
+        as ``envs[i].step(actions[i])`` one after another (the infos as arrays), with the arithmetic done once
+        for all of them; only the joint motion and the distance queries run per env. In one process
+        (``benchmarks/bench_env.py``, 2026-12-18) 64 kinematic envs stepped this way run at 1.45x (obstacles)
+        and 1.95x (no obstacles) one env's steps per second, 8-32 physics envs at 1.0-1.15x. For one env
+        ``step`` is faster: numpy's cost per call outweighs the arithmetic of six values.
+
+        Every env must have the same settings (``config``) and be stepped here, not through wrappers that
+        change a step. :class:`ippo_ctrl.envs.vector.BatchedVectorEnv` steps each group of envs this way.
+        Episodes that end are not reset here.
+
+        Args:
+            envs: Envs of one class with the same settings, each reset.
+            actions: Shape (len(envs), 6).
+        """
+        env0 = envs[0]
+        cfg, nq, n = env0.config, env0.robot.nq, len(envs)
+        if any(env.config is not cfg for env in envs):  # equal settings are one object (_interned)
+            raise ConfigurationError("step_batch: every env must have the same settings (config)")
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != (n, nq):
+            raise InvalidInputError(f"actions must have shape ({n}, {nq}). Got: {a.shape}")
+        if not np.isfinite(a).all():
+            row = int(np.flatnonzero(~np.isfinite(a).all(axis=1))[0])
+            where = "" if n == 1 else f" (env {row})"
+            raise InvalidInputError(f"action must be finite{where}. Got: {a[row].tolist()}")
+        a = np.minimum(np.maximum(a, env0._a_low), env0._a_high)
+        q = np.array([env._q for env in envs])
+        if cfg.action_mode == "delta":
+            dq = cfg.max_delta_rad * a
+        else:
+            dq = np.minimum(np.maximum(a - q, -env0._step_limit), env0._step_limit)
+        q_target = np.minimum(np.maximum(q + dq, env0._lower), env0._upper)
+        shielded = np.zeros(n, dtype=bool)
+        structure = env0._structure
+        if cfg.shield and structure is not None:
+            for i in range(n):
+                if structure.min_distance(q_target[i]) <= 0.0:
+                    q_target[i] = q[i]
+                    shielded[i] = True
+
+        contacts = None  # kinematic: from Coal, in _measure
+        if cfg.mode == "physics":
+            q_new = np.empty_like(q_target)
+            contacts = np.empty(n, dtype=bool)
+            for i, env in enumerate(envs):
+                sim = env._sim
+                sim.move_to(q_target[i], cfg.substeps, start=q[i])
+                q_new[i] = sim.joint_positions()
+                contacts[i] = sim.contacts().any
+        else:
+            q_new = q_target
+        obs64, error, clearance, collision = _measure(envs, q_new, contacts)
+
+        d_obs = obs64[:, _D_OBS_START : _D_OBS_START + cfg.n_obstacles]
+        table_self: np.ndarray | float
+        if structure is None:
+            table_self = math.inf
+        elif structure is env0._collision:  # no obstacles: _measure just measured the same pairs at q_new
+            table_self = clearance
+        else:
+            table_self = np.array([structure.min_distance(qi) for qi in q_new])
+        reward = reach_rewards(error, d_obs, collision, env0._reward, table_self)
+        success = error < cfg.success_threshold_m
+        terminated = success | collision if cfg.terminate_on_collision else success
+        steps = np.empty(n, dtype=np.int64)
+        for i, env in enumerate(envs):
+            env._q, env._obs64 = q_new[i], obs64[i]
+            env._steps += 1
+            steps[i] = env._steps
+            if collision[i] and cfg.replay_collisions and not env._kept:
+                env._replay.append((env._start, env._target.copy(), env.obstacles))
+                del env._replay[:-REPLAY_SCENES]
+                env._kept = True
+            if env.render_mode == "human":
+                env.render()
+        truncated = (steps >= cfg.episode_steps) & ~terminated
+        infos = {
+            "error": error,
+            "is_success": success,
+            "collision": collision,
+            "min_clearance": clearance,
+            "shielded": shielded,
+        }
+        return StepBatch(obs64.astype(np.float32), reward, terminated, truncated, infos)
 
     def _observe(self, q: np.ndarray, collision: bool | None) -> tuple[np.ndarray, dict[str, Any]]:
         """Observation and info at joint positions ``q``; ``collision=None`` takes it from Coal."""

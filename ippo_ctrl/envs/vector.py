@@ -20,6 +20,15 @@ env, 32 envs, 0.89x -> 1.13x one env; physics reach env, 16 envs, 1.26x -> 1.48x
 also share their robot model (:func:`ippo_ctrl.envs.reach.shared_robot`), which keeps the data many copies
 touch per step smaller.
 
+**Batched groups.** Where a group's envs are of one class with a ``step_batch(envs, actions)`` method (the
+reaching envs: :meth:`ippo_ctrl.envs.reach.UR5eReachEnv.step_batch`) and wear only the wrappers
+``gymnasium.make`` adds (:data:`_PASS_THROUGH`), the group steps them in one call from its second step on:
+a step's arithmetic (action bounds, observation layout, reward, episode ends) is done once for the group on
+arrays, and only the joint motion and the distance queries run per env. The values are those of the envs' own
+steps (tests/test_env_batch.py); the time per env drops to 0.5-0.85x (``benchmarks/bench_env.py``, which
+also measures the same envs in one process). Other envs, or envs behind other wrappers (``TimeLimit`` from
+``max_episode_steps``), are stepped one by one.
+
 Episodes reset in the step they end (Gymnasium's ``AutoresetMode.SAME_STEP``, as in stable-baselines3):
 the returned observation is the new episode's first, ``infos["final_obs"]`` / ``infos["final_info"]`` hold
 the old episode's last (masks ``infos["_final_obs"]`` / ``infos["_final_info"]``). Workers run one thread
@@ -30,6 +39,7 @@ with the calling process. A script that starts workers needs the ``if __name__ =
 from __future__ import annotations
 
 import contextlib
+import functools
 import itertools
 import multiprocessing as mp
 import operator
@@ -351,6 +361,8 @@ class _EnvGroup:
         self.envs = [gym.make(env_id, **env_kwargs) for _ in range(count)]
         self._layout: Layout | None = None
         self._getter: Callable[[dict[str, Any]], tuple[Any, ...]] | None = None  # an info's values, layout order
+        self._batch: Any = _UNDECIDED  # the envs' batched step (see _batch_stepper), None, or not yet known
+        self._batch_layout: Layout | None = None
 
     def reset(self, seeds: Sequence[int | None], options: dict[str, Any] | None) -> tuple[np.ndarray, dict]:
         results = [env.reset(seed=s, options=options) for env, s in zip(self.envs, seeds, strict=True)]
@@ -363,6 +375,10 @@ class _EnvGroup:
         The hot path: while every info holds the keys of the group's layout (read in the layout's order, so
         the order an env wrote them in does not matter) and only scalars, each row is built as the env
         answers and the types are checked once for the whole table."""
+        if self._batch is not None and self._batch is not _UNDECIDED:
+            return self._step_batched(actions, obs_out, table_out)
+        if self._batch is _UNDECIDED:  # after this first step the wrappers' checks have run
+            self._batch = _batch_stepper(self.envs)
         getter, m = self._getter, len(self._layout or ())
         packed = getter is not None
         obs, rows, infos = [], [], []
@@ -395,6 +411,35 @@ class _EnvGroup:
         table_out[:, : 3 + len(layout)] = [(*row[:3], *getter(info)) for row, info in zip(rows, infos, strict=True)]
         return _GroupResult(layout, None, finals)
 
+    def _step_batched(self, actions: np.ndarray, obs_out: np.ndarray, table_out: np.ndarray) -> _GroupResult:
+        """:meth:`step_into` through the envs' own batched step: their arrays go to the table as they are."""
+        out = self._batch(actions)
+        infos = out.infos
+        layout = self._batch_layout
+        if layout is None or len(layout) != len(infos):
+            layout = self._batch_layout = _array_layout(infos, len(self.envs))
+        obs_out[:] = out.obs
+        table_out[:, 0] = out.reward
+        table_out[:, 1] = out.terminated
+        table_out[:, 2] = out.truncated
+        if layout is not None:
+            for j, values in enumerate(infos.values()):
+                table_out[:, 3 + j] = values
+        finals: dict[int, tuple[Any, dict[str, Any]]] = {}
+        resets: dict[int, dict[str, Any]] = {}
+        for i in np.flatnonzero(out.terminated | out.truncated).tolist():
+            finals[i] = (out.obs[i].copy(), {key: values[i].item() for key, values in infos.items()})
+            obs_out[i], resets[i] = self.envs[i].reset()
+        keys = tuple(infos)
+        if layout is not None and all(tuple(info) == keys for info in resets.values()):
+            for i, info in resets.items():
+                table_out[i, 3 : 3 + len(keys)] = [info[key] for key in keys]
+            return _GroupResult(layout, None, finals)
+        each = [{key: values[i].item() for key, values in infos.items()} for i in range(len(self.envs))]
+        for i, info in resets.items():
+            each[i] = info
+        return _GroupResult(None, stack_infos(each), finals)
+
     def _scalar_layout(self, infos: Sequence[dict[str, Any]]) -> Layout | None:
         """The table layout of these infos (and the getter of its values), or None unless every one holds
         the same keys, all scalars (at most ``MAX_INFO_COLUMNS``)."""
@@ -420,6 +465,46 @@ class _EnvGroup:
     def close(self) -> None:
         for env in self.envs:
             env.close()
+
+
+#: Wrappers that ``gymnasium.make`` adds and that pass a step through unchanged once the env has been reset
+#: and stepped through them (they check the order of calls and the first step's output).
+_PASS_THROUGH = (gym.wrappers.OrderEnforcing, gym.wrappers.PassiveEnvChecker)
+_UNDECIDED = object()
+
+
+def _batch_stepper(envs: Sequence[gym.Env]) -> Callable[[np.ndarray], Any] | None:
+    """The envs' batched step, ``actions -> result``, where the envs are of one class with a
+    ``step_batch(envs, actions)`` method (as :meth:`ippo_ctrl.envs.reach.UR5eReachEnv.step_batch`) and wear
+    only :data:`_PASS_THROUGH` wrappers; else None (the group steps them one by one).
+
+    ``step_batch`` returns an object with ``obs`` (n, ...), ``reward``, ``terminated``, ``truncated`` (n,)
+    and ``infos`` (a dict of arrays of shape (n,)), the same values as the envs' own steps."""
+    raw = []
+    for env in envs:
+        while isinstance(env, gym.Wrapper):
+            if type(env) not in _PASS_THROUGH:
+                return None
+            env = env.env
+        raw.append(env)
+    cls = type(raw[0])
+    step_batch = getattr(cls, "step_batch", None)
+    if not callable(step_batch) or any(type(env) is not cls for env in raw):
+        return None
+    return functools.partial(step_batch, raw)
+
+
+def _array_layout(infos: dict[str, Any], n: int) -> Layout | None:
+    """The table layout of a batched step's info arrays, or None unless they fit the table (at most
+    ``MAX_INFO_COLUMNS`` arrays of shape (n,) of bools or numbers)."""
+    if len(infos) > MAX_INFO_COLUMNS:
+        return None
+    layout = []
+    for key, values in infos.items():
+        if not (isinstance(values, np.ndarray) and values.shape == (n,) and values.dtype.kind in "biuf"):
+            return None
+        layout.append((key, values.dtype.str))
+    return tuple(layout)
 
 
 def _serve_step(group: _EnvGroup, shared: _SharedStep, conn: Connection, sent: list[Layout | None]) -> int:
