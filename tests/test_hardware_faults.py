@@ -17,8 +17,10 @@ at which each fault surfaces is exact:
   (:class:`LockstepClock`) for a new RTDE package, so every state is fresh.
 
 The UR scenario uses the unmodified ``rtde_receive`` against the simulator in a child process, and a fake
-control interface (``control_factory``, as in ``tests/test_hil_ur.py``): ``hil.ur_sim`` has no control
-script, so the fake ``servoJ`` moves the simulated arm to the commanded position and velocity itself.
+control interface (``control_factory``, as in ``tests/test_hil_ur.py``) whose ``servoJ`` moves the simulated
+arm to the commanded position and velocity itself, so that the e-stop strikes at an exact cycle. The same
+faults over the unmodified ``rtde_control`` and the simulator's emulated control script are in
+``tests/test_hil_ur_control.py``.
 """
 
 from __future__ import annotations

@@ -26,11 +26,13 @@ from ippo_ctrl.hardware import (  # noqa: E402
     ConnectionLostError,
     ControlLoop,
     LoopConfig,
+    LoopCycle,
     SimulatedClock,
 )
 from ippo_ctrl.hardware import cia402 as c  # noqa: E402
+from ippo_ctrl.robot.collision import CollisionModel  # noqa: E402
 from ippo_ctrl.scene import START_Q  # noqa: E402
-from tests.hil_helpers import hybrid_controller, scene_on  # noqa: E402
+from tests.hil_helpers import assert_commands_within_limits, hybrid_controller, recording, scene_on  # noqa: E402
 
 NODES = (1, 2, 3, 4, 5, 6)
 Q0 = np.array([0.1, -1.2, 1.0, 0.3, 0.2, -0.1])
@@ -249,13 +251,22 @@ def test_connect_without_drives_fails_with_a_clear_error(channel: str) -> None:
 # -- closed loop --------------------------------------------------------------------------------------------
 
 
-def test_closed_loop_reaches_the_target_over_can(channel: str) -> None:
+def test_closed_loop_reaches_the_target_around_obstacles_over_can(channel: str) -> None:
     controller = hybrid_controller()
-    scene = scene_on(controller)
+    scene = scene_on(controller)  # the arm slides along an obstacle at the filter's 20 mm clearance
+    collision = CollisionModel(controller.robot, scene.obstacles)
+    clearance: list[float] = []
+
+    def watch(cycle: LoopCycle) -> bool:
+        clearance.append(collision.min_distance(cycle.state.q))  # the drives' measured positions
+        return False
+
     with DriveSim(channel=channel, node_ids=NODES, q0=START_Q, heartbeat_period_s=0.02) as drives:
-        backend = make_backend(channel, heartbeat_timeout_s=1.0)
+        backend = recording(CANBackend)(
+            channel=channel, node_ids=NODES, tpdo_timeout_s=0.2, heartbeat_timeout_s=1.0, enable_timeout_s=3.0
+        )
         loop = ControlLoop(controller, backend, rate_hz=500, config=LoopConfig(), clock=SimulatedClock())
-        result = loop.run(duration_s=4.0)
+        result = loop.run(duration_s=4.0, until=watch)
         q = np.array([drives.position_rad(n) for n in NODES])
         states = [drives.state(n) for n in NODES]
         backend.close()
@@ -264,3 +275,6 @@ def test_closed_loop_reaches_the_target_over_can(channel: str) -> None:
     assert result.stop_sent and states == ["quick_stop_active"] * 6
     error = float(np.linalg.norm(controller.robot.tcp_position(q) - scene.target))
     assert error < 2e-3
+    assert len(clearance) == 2000 and min(clearance) > 0.019  # around the obstacles, never through them
+    assert result.stats.statuses.get("limited", 0) > 100  # the safety filter was at work
+    assert_commands_within_limits(backend.sent, controller.limits, controller.dt_s)
