@@ -137,3 +137,33 @@ def test_assemble_rows_equals_assemble() -> None:
         assert error[i] == rows[i][12]
     free, _ = assemble_rows(q, ee, target)
     assert all(np.array_equal(free[i], assemble(q[i], ee[i], target[i])) for i in range(7))
+
+
+def test_the_vector_env_steps_its_groups_batched_with_the_envs_own_values() -> None:
+    import gymnasium as gym
+
+    from ippo_ctrl.envs.vector import make_vector_env
+
+    env_id, kwargs = "ippo_ctrl/UR5eReachObstacles-v0", {"mode": "kinematic", "episode_steps": 4}
+    venv = make_vector_env(env_id, num_envs=3, num_processes=1, **kwargs)
+    singles = [gym.make(env_id, **kwargs) for _ in range(3)]
+    try:
+        obs, _ = venv.reset(seed=20)
+        for i, env in enumerate(singles):
+            np.testing.assert_array_equal(obs[i], env.reset(seed=20 + i)[0])
+        rng = np.random.default_rng(1)
+        for _ in range(10):  # past two episode ends; from the second step on the group steps batched
+            actions = rng.uniform(-1, 1, size=(3, 6)).astype(np.float32)
+            obs, rewards, terminated, truncated, infos = venv.step(actions)
+            for i, env in enumerate(singles):
+                o, r, te, tr, info = env.step(actions[i])
+                assert (rewards[i], terminated[i], truncated[i]) == (r, te, tr)
+                if te or tr:
+                    np.testing.assert_array_equal(infos["final_obs"][i], o)
+                    assert {k: infos["final_info"][k][i] for k in info} == info
+                    o, info = env.reset()
+                np.testing.assert_array_equal(obs[i], o)
+                assert {k: infos[k][i] for k in info} == info  # the new episode's first info after a reset
+        assert callable(venv._local._batch)
+    finally:
+        venv.close()

@@ -25,9 +25,10 @@ reaching envs: :meth:`ippo_ctrl.envs.reach.UR5eReachEnv.step_batch`) and wear on
 ``gymnasium.make`` adds (:data:`_PASS_THROUGH`), the group steps them in one call from its second step on:
 a step's arithmetic (action bounds, observation layout, reward, episode ends) is done once for the group on
 arrays, and only the joint motion and the distance queries run per env. The values are those of the envs' own
-steps (tests/test_env_batch.py); the time per env drops to 0.5-0.85x (``benchmarks/bench_env.py``, which
-also measures the same envs in one process). Other envs, or envs behind other wrappers (``TimeLimit`` from
-``max_episode_steps``), are stepped one by one.
+steps (tests/test_env_batch.py). In one process (``benchmarks/bench_env.py``, 2026-12-18) 64 kinematic envs
+stepped so run at 1.4-2.0x one env's speed, 8-32 physics envs at 1.0-1.15x, where envs stepped one by one ran
+at 0.7-0.9x. Other envs, or envs behind other wrappers (``TimeLimit`` from ``max_episode_steps``), are
+stepped one by one.
 
 Episodes reset in the step they end (Gymnasium's ``AutoresetMode.SAME_STEP``, as in stable-baselines3):
 the returned observation is the new episode's first, ``infos["final_obs"]`` / ``infos["final_info"]`` hold
@@ -362,7 +363,6 @@ class _EnvGroup:
         self._layout: Layout | None = None
         self._getter: Callable[[dict[str, Any]], tuple[Any, ...]] | None = None  # an info's values, layout order
         self._batch: Any = _UNDECIDED  # the envs' batched step (see _batch_stepper), None, or not yet known
-        self._batch_layout: Layout | None = None
 
     def reset(self, seeds: Sequence[int | None], options: dict[str, Any] | None) -> tuple[np.ndarray, dict]:
         results = [env.reset(seed=s, options=options) for env, s in zip(self.envs, seeds, strict=True)]
@@ -415,9 +415,7 @@ class _EnvGroup:
         """:meth:`step_into` through the envs' own batched step: their arrays go to the table as they are."""
         out = self._batch(actions)
         infos = out.infos
-        layout = self._batch_layout
-        if layout is None or len(layout) != len(infos):
-            layout = self._batch_layout = _array_layout(infos, len(self.envs))
+        layout = _array_layout(infos, len(self.envs))
         obs_out[:] = out.obs
         table_out[:, 0] = out.reward
         table_out[:, 1] = out.terminated
