@@ -305,6 +305,18 @@ def test_send_calls_servoj_with_the_validated_parameters_and_checks_false() -> N
     with pytest.raises(ProtectiveStopError, match="servoJ returned False"):
         backend.send(_command(Q0))
     rx.bits, ctrl.connected = 1, False
+    calls = len(ctrl.calls)
+    with pytest.raises(ConnectionLostError, match="the RTDE control connection is lost"):
+        backend.send(_command(Q0))
+    assert len(ctrl.calls) == calls  # no servoJ on a link that ur-rtde reports lost
+
+    backend, rx, ctrl = _fake_backend()
+
+    def lost_during_the_call(*args: Any) -> bool:
+        ctrl.connected = False
+        return False
+
+    ctrl.servoJ = lost_during_the_call  # type: ignore[method-assign]
     with pytest.raises(ConnectionLostError, match="control link lost"):
         backend.send(_command(Q0))
 

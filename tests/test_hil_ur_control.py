@@ -275,15 +275,15 @@ def test_closed_loop_over_rtde_reaches_the_target_around_obstacles(controller: C
 
 
 def run_with_fault(
-    controller: Controller, sim: URSimProcess, inject: Callable[[], None], **backend_kwargs: Any
+    controller: Controller, sim: URSimProcess, inject: Callable[[RecordingURBackend], None], **backend_kwargs: Any
 ) -> tuple[LoopResult, RecordingURBackend, float]:
-    """Run the loop (connecting the backend), inject the fault after cycle FAULT_CYCLE; returns the result,
-    the backend (still to be closed) and how long [s] the run took."""
+    """Run the loop (connecting the backend), inject the fault (``inject(backend)``) after cycle FAULT_CYCLE;
+    returns the result, the backend (still to be closed) and how long [s] the run took."""
     backend = RecordingURBackend(sim.host, **backend_kwargs)
 
     def until(cycle: LoopCycle) -> bool:
         if cycle.index == FAULT_CYCLE:
-            inject()
+            inject(backend)
         return False
 
     started = time.monotonic()
@@ -314,7 +314,14 @@ def assert_fault_handled(
 
 
 def test_connection_lost_mid_motion(controller: Controller, scene, sim) -> None:
-    result, backend, elapsed = run_with_fault(controller, sim, lambda: sim.drop_connections(True))
+    def drop(backend: RecordingURBackend) -> None:
+        sim.drop_connections(True)
+        # ur-rtde notices the closed sockets on its own threads. Waiting here until it has makes the cycle at
+        # which the loss surfaces exact (the next read_state), and keeps servoJ out of the moment ur-rtde tears
+        # the link down: ur-rtde 1.6.5 can crash (segfault) in a servoJ called then (hil/README.md).
+        wait_for(lambda: not backend.links_up(), timeout_s=2.0, what="ur-rtde to see the dropped link")
+
+    result, backend, elapsed = run_with_fault(controller, sim, drop)
     try:
         assert_fault_handled(result, backend, controller, sim, ConnectionLostError, "ConnectionLostError: UR")
         assert result.outcome == "backend_error" and elapsed < 3.0
@@ -343,7 +350,7 @@ def test_connection_lost_mid_motion(controller: Controller, scene, sim) -> None:
 
 
 def test_protective_stop_mid_motion_then_reconnect_reuploads_and_reseeds(controller: Controller, scene, sim) -> None:
-    result, backend, _ = run_with_fault(controller, sim, sim.protective_stop)
+    result, backend, _ = run_with_fault(controller, sim, lambda _: sim.protective_stop())
     try:
         assert_fault_handled(result, backend, controller, sim, ProtectiveStopError, "ProtectiveStopError: UR")
         assert result.outcome == "backend_error" and "protective stop" in result.reason
@@ -374,7 +381,7 @@ def test_protective_stop_mid_motion_then_reconnect_reuploads_and_reseeds(control
 
 
 def test_emergency_stop_mid_motion(controller: Controller, scene, sim) -> None:
-    result, backend, _ = run_with_fault(controller, sim, sim.emergency_stop)
+    result, backend, _ = run_with_fault(controller, sim, lambda _: sim.emergency_stop())
     try:
         assert_fault_handled(result, backend, controller, sim, EmergencyStopError, "EmergencyStopError: UR")
         assert result.outcome == "backend_error" and "emergency stop" in result.reason
@@ -387,7 +394,7 @@ def test_emergency_stop_mid_motion(controller: Controller, scene, sim) -> None:
 
 
 def test_stalled_outputs_mid_motion(controller: Controller, scene, sim) -> None:
-    result, backend, elapsed = run_with_fault(controller, sim, lambda: sim.stall(True))
+    result, backend, elapsed = run_with_fault(controller, sim, lambda _: sim.stall(True))
     try:
         # The loop's watchdog ends the run on stale states. A servoStop could not be confirmed (its "done" cannot
         # come back), so the backend brakes open-loop: servoJ targets from the last command down to rest, which

@@ -372,6 +372,14 @@ class URRTDEBackend(Backend):
 
     # -- Backend ------------------------------------------------------------------------------------------------
 
+    def links_up(self) -> bool:
+        """Whether ur-rtde reports every interface this backend holds as connected, now (never raises)."""
+        interfaces = [iface for iface in (self._rx, self._ctrl) if iface is not None]
+        try:
+            return bool(interfaces) and all(iface.isConnected() for iface in interfaces)
+        except Exception:
+            return False
+
     @property
     def control_connected(self) -> bool:
         """Whether a control interface is connected (so :meth:`send` and :meth:`stop` can reach the arm)."""
@@ -481,6 +489,10 @@ class URRTDEBackend(Backend):
             self._watchdog_armed = True
         s = self.servo
         args = (q.tolist(), s.speed_rad_s, s.acceleration_rad_s2, s.time_s, s.lookahead_time_s, s.gain)
+        # Checked again right before the call (read_state checked it at the cycle's start): ur-rtde 1.6.5 can
+        # crash in a servoJ that runs while its own thread tears down a link the controller closed.
+        if not self._call("isConnected", self._ctrl.isConnected):
+            raise self._fail(ConnectionLostError(f"UR {self.host}: the RTDE control connection is lost"))
         if not self._call("servoJ", self._ctrl.servoJ, *args):
             raise self._control_error("servoJ")
         self._seed_q = None
