@@ -154,18 +154,25 @@ class Features:
     def __call__(self, q: object, target: object) -> np.ndarray:
         q_arr = self.robot.check_q(q)
         t_arr = _validate.vector(target, 3, "target")
+        ee, d_obs, geometry = self.parts(q_arr)
+        base = assemble(q_arr, ee, t_arr, d_obs)
+        return base if geometry is None else np.concatenate([base, geometry])
+
+    def parts(self, q: np.ndarray) -> tuple[np.ndarray, list[float] | None, np.ndarray | None]:
+        """What the observation at ``q`` [rad] (a checked float64 array, shape (6,)) holds besides ``q`` and
+        the target: the TCP position [m], ``d_obs`` (None without a collision model) and the geometry values
+        (None unless ``obstacle_features="geometry"`` with obstacles). Runs forward kinematics at ``q``.
+        :func:`assemble` (or :func:`assemble_rows` for many) lays them out."""
         collision = self.collision
         if collision is None:
-            self.robot.forward(q_arr)
-            return assemble(q_arr, self.robot.tcp_position_now(), t_arr)
+            self.robot.forward(q)
+            return self.robot.tcp_position_now(), None, None
         if self.obstacle_features == "distance":
-            d_obs = collision._obstacle_distances(q_arr)  # runs FK at q_arr
-            return assemble(q_arr, self.robot.tcp_position_now(), t_arr, d_obs)
-        d_obs, points = collision._obstacle_witnesses(q_arr)  # runs FK at q_arr
+            d_obs = collision._obstacle_distances(q)  # runs FK at q
+            return self.robot.tcp_position_now(), d_obs, None
+        d_obs, points = collision._obstacle_witnesses(q)  # runs FK at q
         ee = self.robot.tcp_position_now()
-        base = assemble(q_arr, ee, t_arr, d_obs)
         if not points:
-            return base
+            return ee, d_obs, None
         centers = np.array([o.center for o in collision.obstacles])
-        geometry = np.hstack([centers - np.array(points), centers - ee])
-        return np.concatenate([base, geometry.ravel()])
+        return ee, d_obs, np.hstack([centers - np.array(points), centers - ee]).ravel()

@@ -215,30 +215,22 @@ def _measure(
     """Observations (n, size) float64, errors (n,), clearances (n,) and collisions (n,) of ``envs[i]`` at
     joint positions ``q[i]``; ``contacts`` are the physics' collisions (None: from Coal's clearance).
 
-    Row ``i`` equals ``envs[i].features(q[i], target)`` exactly: the same Pinocchio and Coal queries per env
-    as :class:`ippo_ctrl.features.Features`, then one :func:`ippo_ctrl.features.assemble_rows` for all."""
-    env0 = envs[0]
-    cfg, robot = env0.config, env0.robot
+    Row ``i`` equals ``envs[i].features(q[i], target)`` exactly: the same :meth:`ippo_ctrl.features.Features.parts`
+    per env, then one :func:`ippo_ctrl.features.assemble_rows` for all."""
+    cfg = envs[0].config
     n, m = len(envs), cfg.n_obstacles
     ee = np.empty((n, 3))
     d_obs = np.empty((n, m))
     geometry = np.empty((n, GEOMETRY_VALUES * m)) if cfg.obstacle_features == "geometry" and m else None
     clearance = np.empty(n)
     for i, env in enumerate(envs):
-        qi, collision = q[i], env._collision
-        if geometry is not None:
-            d, points = collision._obstacle_witnesses(qi)  # runs FK at qi
+        qi = q[i]
+        ee[i], d, g = env._features.parts(qi)
+        if m:
             d_obs[i] = d
-            ee[i] = robot.tcp_position_now()
-            centers = np.array([o.center for o in collision.obstacles])
-            geometry[i] = np.hstack([centers - np.array(points), centers - ee[i]]).ravel()
-        else:
-            if m:
-                d_obs[i] = collision._obstacle_distances(qi)  # runs FK at qi
-            else:
-                robot.forward(qi)
-            ee[i] = robot.tcp_position_now()
-        clearance[i] = collision.min_distance(qi)
+        if geometry is not None:
+            geometry[i] = g
+        clearance[i] = env._collision.min_distance(qi)
     targets = np.array([env._target for env in envs])
     extra = () if not m else (d_obs,) if geometry is None else (d_obs, geometry)
     obs64, error = assemble_rows(q, ee, targets, *extra)
@@ -470,10 +462,8 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
             clearance = self._structure.min_distance(q_new)
         reward = reach_reward(info["error"], d_obs, info["collision"], self._reward, clearance)
         terminated = info["is_success"] or (cfg.terminate_on_collision and info["collision"])
-        if info["collision"] and cfg.replay_collisions and not self._kept:
-            self._replay.append((self._start, self._target.copy(), self.obstacles))
-            del self._replay[:-REPLAY_SCENES]
-            self._kept = True
+        if info["collision"]:
+            self._keep_for_replay()
         truncated = self._steps >= cfg.episode_steps and not terminated
         if self.render_mode == "human":
             self.render()
@@ -551,10 +541,8 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
             env._q, env._obs64 = q_new[i], obs64[i]
             env._steps += 1
             steps[i] = env._steps
-            if collision[i] and cfg.replay_collisions and not env._kept:
-                env._replay.append((env._start, env._target.copy(), env.obstacles))
-                del env._replay[:-REPLAY_SCENES]
-                env._kept = True
+            if collision[i]:
+                env._keep_for_replay()
             if env.render_mode == "human":
                 env.render()
         truncated = (steps >= cfg.episode_steps) & ~terminated
@@ -584,6 +572,13 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
             "shielded": False,
         }
         return obs64.astype(np.float32), info
+
+    def _keep_for_replay(self) -> None:
+        """This episode collided: with ``replay_collisions``, keep its scene for a replay (once per episode)."""
+        if self.config.replay_collisions and not self._kept:
+            self._replay.append((self._start, self._target.copy(), self.obstacles))
+            del self._replay[:-REPLAY_SCENES]
+            self._kept = True
 
     def _start_pose(self, rng: np.random.Generator) -> np.ndarray:
         """START_Q, perturbed by up to ``start_noise_rad`` per joint where that leaves the robot clear."""
