@@ -40,6 +40,10 @@ SETTINGS = {
         {"mode": "kinematic", "shield": True, "reward": {"w_clearance": 1.0}, "episode_steps": 30},
         60,
     ),
+    "projection": (
+        {"mode": "kinematic", "n_obstacles": 3, "projection_m": 0.03, "projection_penalty": 10.0, "episode_steps": 40},
+        60,
+    ),
     "physics reach": ({"mode": "physics", "episode_steps": 12}, 25),
     "physics obstacles": ({"mode": "physics", "n_obstacles": 3, "episode_steps": 12}, 25),
 }
@@ -80,7 +84,7 @@ def test_step_batch_equals_the_envs_own_steps(name: str) -> None:
     assert seen["ends"] > 0  # episodes ended (truncation at 100 steps, success or collision) and restarted
     if kwargs.get("n_obstacles") and not kwargs.get("terminate_on_collision", True):
         assert seen["collision"] > 5  # the collision branches ran (penalty, replay store)
-    if kwargs.get("shield"):
+    if kwargs.get("shield") or kwargs.get("projection_m"):
         assert seen["shielded"] > 0
 
 

@@ -183,12 +183,20 @@ def test_evaluation_turns_training_only_settings_off() -> None:
         env_id = "ippo_ctrl/UR5eReachObstacles-v0"
 
         def __init__(self) -> None:
-            self.env_kwargs = {"mode": "kinematic", "replay_collisions": 0.5, "start_noise_rad": 0.3}
+            self.env_kwargs = {
+                "mode": "kinematic",
+                "replay_collisions": 0.5,
+                "start_noise_rad": 0.3,
+                "projection_m": 0.03,
+                "projection_penalty": 10.0,
+            }
 
     assert eval_env_kwargs(_Trained(), EvalConfig()) == {  # type: ignore[arg-type]
         "mode": "kinematic",
         "replay_collisions": 0.0,
         "start_noise_rad": 0.0,
+        "projection_m": 0.0,
+        "projection_penalty": 10.0,
     }
     asked = EvalConfig(env_kwargs={"start_noise_rad": 0.1})
     assert eval_env_kwargs(_Trained(), asked)["start_noise_rad"] == 0.1  # type: ignore[arg-type]

@@ -159,3 +159,60 @@ def test_the_number_of_env_processes_does_not_change_what_is_learned(tmp_path: P
     assert a.keys() == b.keys()
     for key in a:
         assert torch.equal(a[key], b[key]), key
+
+
+PROJECTED = {"mode": "kinematic", "n_obstacles": 3, "projection_m": 0.03}
+
+
+def test_imitate_projection_needs_an_env_that_projects(tmp_path: Path) -> None:
+    with pytest.raises(ConfigurationError, match="imitate_projection must be >= 0"):
+        small_config(imitate_projection=-1.0)
+    cfg = small_config(
+        imitate_projection=1.0, env_id="ippo_ctrl/UR5eReachObstacles-v0", env_kwargs={"mode": "kinematic"}
+    )
+    with pytest.raises(ConfigurationError, match="projection_m > 0"):
+        Trainer(cfg, tmp_path)
+
+
+def test_the_imitated_step_is_the_step_the_projection_made(tmp_path: Path) -> None:
+    cfg = small_config(imitate_projection=1.0, env_id="ippo_ctrl/UR5eReachObstacles-v0", env_kwargs=PROJECTED)
+    trainer = Trainer(cfg, tmp_path)
+    try:
+        obs, _ = trainer.envs.reset(seed=list(range(cfg.num_envs)))
+        rng = np.random.default_rng(0)
+        seen = {"projected": 0, "ended": 0}
+        for _ in range(150):
+            actions = rng.uniform(-1.0, 1.0, (cfg.num_envs, 6))
+            q_before = obs[:, :6].astype(np.float64)
+            next_obs, _, terminated, truncated, infos = trainer.envs.step(actions)
+            done = terminated | truncated
+            made, projected = trainer._projected_steps(obs, next_obs, infos, done)
+            for i in range(cfg.num_envs):
+                after = infos["final_obs"][i][:6] if done[i] else next_obs[i, :6]
+                expected = np.clip((after - q_before[i]) / 0.1, -1.0, 1.0)
+                np.testing.assert_allclose(made[i], expected, atol=1e-5)
+                info_shielded = infos["final_info"]["shielded"][i] if done[i] else infos["shielded"][i]
+                assert projected[i] == info_shielded
+                if not projected[i]:  # an unchanged step is the action itself (within float32)
+                    np.testing.assert_allclose(made[i], actions[i], atol=2e-5)
+            seen["projected"] += int(projected.sum())
+            seen["ended"] += int(done.sum())
+            obs = next_obs
+        assert seen["projected"] > 0 and seen["ended"] > 0
+    finally:
+        trainer.envs.close()
+
+
+def test_a_short_run_learns_to_ask_for_the_projected_step(tmp_path: Path) -> None:
+    cfg = small_config(
+        imitate_projection=1.0,
+        env_id="ippo_ctrl/UR5eReachObstacles-v0",
+        env_kwargs=PROJECTED,
+        total_steps=16_384,
+        checkpoint_every=16_384,
+    )
+    Trainer(cfg, tmp_path).train(progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    first, last = rows[0]["imitation_loss"], rows[-1]["imitation_loss"]
+    # stated margin: the squared gap to the projected step falls to at most half of the first update's
+    assert last <= 0.5 * first, (first, last)

@@ -45,7 +45,8 @@ Targets are clipped to the joint position limits in both modes.
 training termination) or, with ``terminate_on_collision`` (default), on any collision; ``truncated`` after
 ``episode_steps`` (100) steps. ``info`` holds ``error`` [m], ``is_success``, ``collision`` and
 ``min_clearance`` [m] (the smallest signed distance over every robot-obstacle, robot-table and self pair,
-from Coal, in both modes) and ``shielded`` (the step was refused by the optional table/self ``shield``).
+from Coal, in both modes) and ``shielded`` (the step was refused by the optional table/self ``shield``, or
+changed by the optional ``projection_m``).
 
 ``reset(options=...)`` accepts ``{"q": joint positions, "target": xyz, "obstacles": [Sphere, ...]}`` to place
 a scene by hand (each key optional; the rest is drawn as usual).
@@ -65,6 +66,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ippo_ctrl import _validate
+from ippo_ctrl.envs.projection import StepProjection
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError
 from ippo_ctrl.features import (
     ERROR_INDEX,
@@ -84,7 +86,7 @@ MODES = ("physics", "kinematic")
 ACTION_MODES = ("delta", "absolute")
 RESET_OPTIONS = ("q", "target", "obstacles")
 #: Settings that only shape training and are reset to their defaults for evaluation.
-TRAINING_ONLY: dict[str, Any] = {"start_noise_rad": 0.0, "replay_collisions": 0.0}
+TRAINING_ONLY: dict[str, Any] = {"start_noise_rad": 0.0, "replay_collisions": 0.0, "projection_m": 0.0}
 #: How many collision scenes ``replay_collisions`` keeps.
 REPLAY_SCENES = 64
 _D_OBS_START = observation_size(0)  # the observation's d_obs values start here
@@ -123,6 +125,12 @@ class ReachConfig:
             training device (the hard scenes are a small share of the steps otherwise); evaluation turns it
             off (:data:`TRAINING_ONLY`), and a reset with a seed empties the store, so that runs stay
             reproducible from any seeded reset. 0 by default.
+        projection_m: 0 (off) or a clearance [m]: each step's joint increment is replaced by the nearest one
+            whose first-order distances keep every robot-obstacle, robot-table and self pair this far apart
+            (:class:`ippo_ctrl.envs.projection.StepProjection`), before the ``shield``; ``info["shielded"]``
+            says the step was changed. A training device, turned off for evaluation (:data:`TRAINING_ONLY`).
+        projection_penalty: Subtracted from the reward per ``max_delta_rad`` of change the projection made
+            (the Euclidean norm of the joint increment's change, divided by ``max_delta_rad``).
     """
 
     n_obstacles: int = 0
@@ -142,6 +150,8 @@ class ReachConfig:
     shield: bool = False
     obstacle_features: str = "distance"
     replay_collisions: float = 0.0
+    projection_m: float = 0.0
+    projection_penalty: float = 0.0
 
     def __post_init__(self) -> None:
         _validate.known_name(self.mode, MODES, "mode")
@@ -160,6 +170,10 @@ class ReachConfig:
             raise ConfigurationError(
                 f"ReachConfig.replay_collisions must be in [0, 1]. Got: {self.replay_collisions!r}"
             )
+        for name in ("projection_m", "projection_penalty"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0.0):
+                raise ConfigurationError(f"ReachConfig.{name} must be a finite number >= 0. Got: {value!r}")
         if not (isinstance(self.start_noise_rad, int | float) and 0.0 <= self.start_noise_rad <= math.pi):
             raise ConfigurationError(f"ReachConfig.start_noise_rad must be in [0, pi]. Got: {self.start_noise_rad!r}")
         if not isinstance(self.reward, RewardConfig):
@@ -253,8 +267,8 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         mode: ``"physics"`` or ``"kinematic"``.
         action_mode: ``"delta"`` or ``"absolute"``.
         max_delta_rad, a_max_rad, dt_s, substeps, solver_iterations, episode_steps, success_threshold_m,
-        terminate_on_collision, start_noise_rad, robot, shield, obstacle_features, replay_collisions: See
-            :class:`ReachConfig`.
+        terminate_on_collision, start_noise_rad, robot, shield, obstacle_features, replay_collisions,
+            projection_m, projection_penalty: See :class:`ReachConfig`.
         reward: ``"paper"``, ``"authors"``, a :class:`ippo_ctrl.reward.RewardConfig` or a mapping of its fields.
         render_size: Image size (width, height) [pixels] for ``"rgb_array"``.
     """
@@ -282,6 +296,8 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         shield: bool = False,
         obstacle_features: str = "distance",
         replay_collisions: float = 0.0,
+        projection_m: float = 0.0,
+        projection_penalty: float = 0.0,
         render_size: tuple[int, int] = (480, 360),
     ) -> None:
         if render_mode is not None:
@@ -306,6 +322,8 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
                 shield=shield,
                 obstacle_features=obstacle_features,
                 replay_collisions=replay_collisions,
+                projection_m=projection_m,
+                projection_penalty=projection_penalty,
             )
         )
         if len(render_size) != 2 or min(render_size) < 1:
@@ -331,6 +349,7 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         self._reward = cfg.reward
         # The reward's table and self clearance term, and the shield, need those pairs alone (no obstacles).
         self._structure = _shared_structure(cfg.robot) if cfg.reward.w_clearance or cfg.shield else None
+        self._projection = StepProjection(self.robot, self._collision, cfg.projection_m) if cfg.projection_m else None
 
         bound = 1.0 if cfg.action_mode == "delta" else cfg.a_max_rad
         self.action_space = spaces.Box(-bound, bound, shape=(nq,), dtype=np.float32)
@@ -438,9 +457,13 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         else:
             dq = np.minimum(np.maximum(a - q, -self._step_limit), self._step_limit)
         q_target = np.minimum(np.maximum(q + dq, self._lower), self._upper)
+        projected, penalty = False, 0.0
+        if self._projection is not None:
+            q_target, projected, penalty = self._project(q, q_target)
         shielded = cfg.shield and self._structure is not None and self._structure.min_distance(q_target) <= 0.0
         if shielded:
             q_target = q
+        shielded = shielded or projected
 
         if cfg.mode == "physics":
             sim = self._sim
@@ -461,6 +484,8 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         else:
             clearance = self._structure.min_distance(q_new)
         reward = reach_reward(info["error"], d_obs, info["collision"], self._reward, clearance)
+        if projected:
+            reward -= penalty
         terminated = info["is_success"] or (cfg.terminate_on_collision and info["collision"])
         if info["collision"]:
             self._keep_for_replay()
@@ -505,6 +530,10 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
             dq = np.minimum(np.maximum(a - q, -env0._step_limit), env0._step_limit)
         q_target = np.minimum(np.maximum(q + dq, env0._lower), env0._upper)
         shielded = np.zeros(n, dtype=bool)
+        penalty = np.zeros(n)
+        if env0._projection is not None:
+            for i, env in enumerate(envs):
+                q_target[i], shielded[i], penalty[i] = env._project(q[i], q_target[i])
         structure = env0._structure
         if cfg.shield and structure is not None:
             for i in range(n):
@@ -534,6 +563,8 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         else:
             table_self = np.array([structure.min_distance(qi) for qi in q_new])
         reward = reach_rewards(error, d_obs, collision, env0._reward, table_self)
+        if env0._projection is not None:
+            reward = np.where(shielded, reward - penalty, reward)
         success = error < cfg.success_threshold_m
         terminated = success | collision if cfg.terminate_on_collision else success
         steps = np.empty(n, dtype=np.int64)
@@ -572,6 +603,20 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
             "shielded": False,
         }
         return obs64.astype(np.float32), info
+
+    def _project(self, q: np.ndarray, q_target: np.ndarray) -> tuple[np.ndarray, bool, float]:
+        """``projection_m``: the projected joint target, whether it differs from ``q_target``, and the penalty."""
+        cfg = self.config
+        dq = q_target - q
+        bound = cfg.max_delta_rad if cfg.action_mode == "delta" else self._step_limit
+        lb = np.minimum(dq, np.maximum(self._lower - q, -bound))
+        ub = np.maximum(dq, np.minimum(self._upper - q, bound))
+        assert self._projection is not None
+        safe = self._projection(q, dq, lb, ub)
+        if safe is dq:
+            return q_target, False, 0.0
+        change = float(np.linalg.norm(safe - dq))
+        return q + safe, change > 0.0, cfg.projection_penalty * change / cfg.max_delta_rad
 
     def _keep_for_replay(self) -> None:
         """This episode collided: with ``replay_collisions``, keep its scene for a replay (once per episode)."""

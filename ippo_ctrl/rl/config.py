@@ -94,6 +94,11 @@ class TrainConfig:
     pf_eta: float = 0.6
     """Lower clip of the policy-feedback discount (paper: eta in (0.6, 0.99); authors: 0.6)."""
 
+    imitate_projection: float = 0.0
+    """Weight of an actor loss that pulls the mean action toward the step the env's projection made, on the
+    steps it changed (``info["shielded"]``): the squared distance to that step in action units, averaged over
+    those steps. Needs an env with ``projection_m`` and delta actions; 0 (off) by default."""
+
     torch_threads: int = 1
     """torch intra-op threads in the learner; the env workers use the other core."""
     checkpoint_every: int = 100_000
@@ -122,6 +127,8 @@ class TrainConfig:
         for name in ("lr_actor", "lr_critic", "clip_eps", "gae_lambda"):
             if not getattr(self, name) > 0:
                 raise ConfigurationError(f"TrainConfig.{name} must be > 0. Got: {getattr(self, name)}")
+        if not self.imitate_projection >= 0.0:
+            raise ConfigurationError(f"TrainConfig.imitate_projection must be >= 0. Got: {self.imitate_projection}")
         if self.checkpoint_every < self.batch_size:
             raise ConfigurationError(
                 f"TrainConfig.checkpoint_every must be >= one batch ({self.batch_size} steps). "

@@ -12,6 +12,11 @@ One update, in the order of the code below:
    for the actor, mean squared error to the GAE targets for the critic (eq. 6/17), each with its own Adam and a
    gradient-norm clip; learning rates decay linearly.
 
+Not in the paper: with ``imitate_projection`` (and an env whose ``projection_m`` moves each step to the nearest
+one that keeps the robot clear), the actor's loss also pulls ``mu(s)`` toward the step the projection made,
+on the steps it changed. That step is read from the observations (the joint positions before and after,
+divided by the env's ``max_delta_rad``), so it needs nothing but the env's ``shielded`` flag.
+
 Checkpoints. Every ``checkpoint_every`` env steps (at the end of an update) the trainer saves the networks,
 optimisers, normaliser statistics and RNG states, then resets every env with seeds derived from the run seed
 and the checkpoint index. A run resumed from a checkpoint therefore continues exactly as the uninterrupted
@@ -97,6 +102,7 @@ class Trainer:
         self.action_low = np.asarray(self.envs.single_action_space.low, dtype=np.float64)
         self.action_high = np.asarray(self.envs.single_action_space.high, dtype=np.float64)
         action_max = float(np.max(np.abs(np.concatenate([self.action_low, self.action_high]))))
+        self._imitation_scale = self._projection_scale() if config.imitate_projection else 0.0
         self.actor = Actor(obs_size, act_size, action_max, config.hidden, config.log_std_init)
         self.critic = Critic(obs_size, config.hidden)
         self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=config.lr_actor, eps=1e-5)
@@ -115,6 +121,16 @@ class Trainer:
             )
         else:
             (self.out_dir / "metrics.jsonl").unlink(missing_ok=True)
+
+    def _projection_scale(self) -> float:
+        """``1 / max_delta_rad`` of the envs, after checking that they project their steps in delta mode."""
+        env_config = self.envs.get_attr("config")[0]
+        if not getattr(env_config, "projection_m", 0.0) or getattr(env_config, "action_mode", "") != "delta":
+            raise ConfigurationError(
+                "imitate_projection needs a reaching env with projection_m > 0 and action_mode 'delta' "
+                "(--env-set projection_m=0.03)"
+            )
+        return 1.0 / float(env_config.max_delta_rad)
 
     # -- checkpoints ----------------------------------------------------------------------------------------
 
@@ -192,6 +208,9 @@ class Trainer:
         buf_final_val = np.zeros((T, N))  # V(final obs) where an episode was truncated
         buf_term = np.zeros((T, N))
         buf_done = np.zeros((T, N))
+        imitate = cfg.imitate_projection > 0.0
+        buf_made = np.zeros((T, N, A), dtype=np.float32) if imitate else None  # the step the projection made
+        buf_projected = np.zeros((T, N), dtype=bool) if imitate else None
 
         try:
             while self.global_step < cfg.total_steps:
@@ -245,6 +264,8 @@ class Trainer:
                         with torch.no_grad():
                             final_v = self.critic(torch.as_tensor(final_n, dtype=torch.float32)).numpy()
                         buf_final_val[t, truncated_only] = final_v
+                    if buf_made is not None and buf_projected is not None:
+                        buf_made[t], buf_projected[t] = self._projected_steps(obs, next_obs, infos, done)
                     obs = next_obs
                     self.global_step += N
                     if bar is not None:
@@ -267,6 +288,8 @@ class Trainer:
                     buf_counts.reshape(-1),
                     adv.reshape(-1),
                     ret.reshape(-1),
+                    None if buf_made is None else buf_made.reshape(T * N, -1),
+                    None if buf_projected is None else buf_projected.reshape(-1),
                 )
 
                 row = self._metrics_row(beta, np.mean(gammas), losses)
@@ -316,6 +339,8 @@ class Trainer:
         counts: np.ndarray,
         adv: np.ndarray,
         ret: np.ndarray,
+        made: np.ndarray | None = None,
+        projected: np.ndarray | None = None,
     ) -> dict[str, float]:
         cfg = self.config
         obs_t = torch.as_tensor(obs)
@@ -325,7 +350,11 @@ class Trainer:
         adv_t = torch.as_tensor(adv, dtype=torch.float32)
         ret_t = torch.as_tensor(ret, dtype=torch.float32)
         B = obs.shape[0]
+        made_t = None if made is None else torch.as_tensor(made)
+        projected_t = None if projected is None else torch.as_tensor(projected, dtype=torch.float32)
         stats = {"actor_loss": 0.0, "critic_loss": 0.0, "entropy": 0.0, "clip_frac": 0.0}
+        if made_t is not None:
+            stats["imitation_loss"] = 0.0
         n_steps = 0
         for _ in range(cfg.update_epochs):
             perm = torch.as_tensor(self.rng.permutation(B))
@@ -341,6 +370,12 @@ class Trainer:
                 surrogate = torch.min(ratio * mb_adv, ratio.clamp(1 - cfg.clip_eps, 1 + cfg.clip_eps) * mb_adv)
                 entropy = torch.distributions.Normal(mu, std).entropy().sum(-1).mean()
                 actor_loss = -surrogate.mean() - cfg.ent_coef * entropy
+                if made_t is not None and projected_t is not None:
+                    weight = projected_t[idx]
+                    gap = (mu - made_t[idx]).pow(2).sum(-1)
+                    imitation = (weight * gap).sum() / weight.sum().clamp(min=1.0)
+                    actor_loss = actor_loss + cfg.imitate_projection * imitation
+                    stats["imitation_loss"] += imitation.item()
                 self.opt_actor.zero_grad()
                 actor_loss.backward()
                 torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
@@ -358,6 +393,22 @@ class Trainer:
                 stats["clip_frac"] += float(((ratio - 1).abs() > cfg.clip_eps).float().mean())
                 n_steps += 1
         return {k: v / max(n_steps, 1) for k, v in stats.items()}
+
+    def _projected_steps(
+        self, obs: np.ndarray, next_obs: np.ndarray, infos: dict[str, Any], done: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """For :attr:`TrainConfig.imitate_projection`: each env's step in action units (the joint positions it
+        ended at minus those it started from, over ``max_delta_rad``; an ended episode's from its final
+        observation) and whether the projection changed it."""
+        A = self.action_size
+        after = np.array(next_obs[:, :A], dtype=np.float64)
+        projected = np.array(infos.get("shielded", np.zeros(len(done), dtype=bool)), dtype=bool)
+        final_info = infos.get("final_info", {})
+        for i in np.flatnonzero(done):
+            after[i] = infos["final_obs"][i][:A]
+            projected[i] = bool(final_info["shielded"][i])
+        made = np.clip((after - obs[:, :A]) * self._imitation_scale, self.action_low, self.action_high)
+        return made.astype(np.float32), projected
 
     # -- reporting ------------------------------------------------------------------------------------------------
 

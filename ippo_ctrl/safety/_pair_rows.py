@@ -68,7 +68,7 @@ def approach_bounds(
     return np.minimum(gap / damper_time_s, np.sqrt(at * at + 2.0 * decel * gap) - at)
 
 
-def _gradients(robot: RobotModel, frames: np.ndarray, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+def closing_rates(robot: RobotModel, frames: np.ndarray, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     """``n^T J_p`` (k, nq) for each witness point ``p`` fixed to its frame.
 
     Pinocchio's world-frame joint Jacobian ``data.J`` (6, nv) gives column ``i`` as the spatial velocity
@@ -123,9 +123,9 @@ def damper_rows(
         return Constraint.empty(nq)
     # Every row at once: Python touches the pairs only through the arrays of the NearSet.
     normals, unusable = unit_normals(near)
-    g = _gradients(robot, near.frame, near.point_robot, normals)
+    g = closing_rates(robot, near.frame, near.point_robot, normals)
     if relative:
-        g -= _gradients(robot, near.other_frame, near.point_other, normals)
+        g -= closing_rates(robot, near.other_frame, near.point_other, normals)
     distance = near.distance
     shift = np.einsum("ij,ij->i", normals, other_velocity) if other_velocity is not None else 0.0
     decel = params.decel_fraction * (np.abs(g) @ params.joint_accel)
