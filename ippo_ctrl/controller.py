@@ -516,8 +516,9 @@ class Controller:
         d[: order.shape[0]] = d_obs[order]
         if self._obstacle_features == "distance":
             return np.concatenate([base, d])
-        geometry = np.zeros((slots, GEOMETRY_VALUES))
-        geometry[:, 2] = geometry[:, 5] = far  # an empty slot: an obstacle far above the arm and the TCP
+        geometry = np.zeros((slots, GEOMETRY_VALUES))  # "gradient": an empty slot's distance does not change
+        if self._obstacle_features == "geometry":
+            geometry[:, 2] = geometry[:, 5] = far  # an empty slot: an obstacle far above the arm and the TCP
         geometry[: order.shape[0]] = obs[nb + n :].reshape(n, GEOMETRY_VALUES)[order]
         return np.concatenate([base, d, geometry.ravel()])
 

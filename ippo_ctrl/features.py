@@ -27,6 +27,11 @@ Measured (IPPO, 2e6 kinematic steps, seed 0, the shipped card's other flags): ge
 with 12.6 % collisions against the shipped distance policy's 89 % and 13.2 %, within seed noise, so the
 shipped policy keeps the paper's state; most remaining collisions happen in the first five steps from
 starts 2 to 8 cm from an obstacle, where no state helps a policy bounded to 0.1 rad per 50 ms step.
+
+**Distance gradients (beyond the paper).** ``obstacle_features="gradient"`` appends, after ``d_obs``, six
+values per obstacle: ``d d_obs_k / d q``, how fast each joint closes (negative) or opens the gap to obstacle
+``k`` [m/rad], from the witness point on the nearest link and its Jacobian (``d_obs_k_dq1 .. d_obs_k_dq6``;
+16 + 7 n values). It says in joint space, where the policy acts, which way is clear.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+import pinocchio as pin
 
 from ippo_ctrl import _validate
 from ippo_ctrl.exceptions import InvalidInputError
@@ -58,20 +64,21 @@ BASE_NAMES = (
 OBSERVATION_NAMES = (*BASE_NAMES, "d_obs_1", "d_obs_2", "d_obs_3")
 #: Index of the error norm ``e`` in the observation.
 ERROR_INDEX = BASE_NAMES.index("error")
-#: What the observation says about each obstacle: the paper's distance, or the distance and its geometry.
-OBSTACLE_FEATURES = ("distance", "geometry")
+#: What the observation says about each obstacle: the paper's distance, the distance and its geometry, or the
+#: distance and its gradient with respect to the joints.
+OBSTACLE_FEATURES = ("distance", "geometry", "gradient")
 #: Values per obstacle after ``d_obs`` with ``obstacle_features="geometry"``.
 GEOMETRY_VALUES = 6
 _GEOMETRY_SUFFIXES = ("wx", "wy", "wz", "cx", "cy", "cz")
 
 
 def values_per_obstacle(obstacle_features: str = "distance") -> int:
-    """Observation values each obstacle adds: 1 (``"distance"``) or 7 (``"geometry"``)."""
-    return 1 + (GEOMETRY_VALUES if obstacle_features == "geometry" else 0)
+    """Observation values each obstacle adds: 1 (``"distance"``) or 7 (``"geometry"``, ``"gradient"``)."""
+    return 1 + (0 if obstacle_features == "distance" else GEOMETRY_VALUES)
 
 
 def observation_size(n_obstacles: int, obstacle_features: str = "distance") -> int:
-    """16 + one value per obstacle (``"distance"``), or 16 + 7 per obstacle (``"geometry"``)."""
+    """16 + one value per obstacle (``"distance"``), or 16 + 7 per obstacle (``"geometry"``, ``"gradient"``)."""
     return len(BASE_NAMES) + n_obstacles * values_per_obstacle(obstacle_features)
 
 
@@ -80,6 +87,8 @@ def observation_names(n_obstacles: int, obstacle_features: str = "distance") -> 
     names = [*BASE_NAMES, *(f"d_obs_{i}" for i in range(1, n_obstacles + 1))]
     if obstacle_features == "geometry":
         names += [f"obs_{i}_{s}" for i in range(1, n_obstacles + 1) for s in _GEOMETRY_SUFFIXES]
+    elif obstacle_features == "gradient":
+        names += [f"d_obs_{i}_dq{j}" for i in range(1, n_obstacles + 1) for j in range(1, 7)]
     return tuple(names)
 
 
@@ -120,8 +129,8 @@ class Features:
     Args:
         robot: Kinematics (its TCP frame is the paper's end-effector).
         collision: The obstacles' distance model; ``None`` for the obstacle-free 16-value state.
-        obstacle_features: ``"distance"`` (the paper's ``d_obs``) or ``"geometry"`` (``d_obs`` plus six
-            values per obstacle; see the module docstring).
+        obstacle_features: ``"distance"`` (the paper's ``d_obs``), ``"geometry"`` or ``"gradient"`` (``d_obs``
+            plus six values per obstacle; see the module docstring).
 
     ``features(q, target)`` returns ``observation_size(n_obstacles, obstacle_features)`` float64 values in
     the order of :attr:`names`. Obstacles are whatever ``collision`` holds at call time (``set_obstacles``).
@@ -170,9 +179,26 @@ class Features:
         if self.obstacle_features == "distance":
             d_obs = collision._obstacle_distances(q)  # runs FK at q
             return self.robot.tcp_position_now(), d_obs, None
+        if self.obstacle_features == "gradient":
+            return self._gradient_parts(q)
         d_obs, points = collision._obstacle_witnesses(q)  # runs FK at q
         ee = self.robot.tcp_position_now()
         if not points:
             return ee, d_obs, None
         centers = np.array([o.center for o in collision.obstacles])
         return ee, d_obs, np.hstack([centers - np.array(points), centers - ee]).ravel()
+
+    def _gradient_parts(self, q: np.ndarray) -> tuple[np.ndarray, list[float], np.ndarray | None]:
+        """``parts`` of the ``"gradient"`` state: per obstacle, ``d d_obs / d q`` = ``-n^T J_p`` at the witness
+        point ``p`` of its nearest link (``n`` the unit normal toward the obstacle), (n_obstacles * 6,)."""
+        from ippo_ctrl.safety._pair_rows import closing_rates
+
+        assert self.collision is not None
+        d_obs, points, normals, frames = self.collision._obstacle_witness_pairs(q)  # runs FK at q
+        ee = self.robot.tcp_position_now()
+        if not d_obs:
+            return ee, d_obs, None
+        n = np.array(normals)
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        pin.computeJointJacobians(self.robot.model, self.robot.data, q)
+        return ee, d_obs, -closing_rates(self.robot, frames, np.array(points), n).ravel()

@@ -397,3 +397,27 @@ def test_a_capsule_tilting_past_level_near_the_table_is_braked_in_time() -> None
     assert {cmd.status for cmd in cmds} <= {"ok", "limited"}, c.stop_reason
     assert min(cmd.diagnostics.min_clearance_m for cmd in cmds) >= c.config.safety.table_clearance_m
     assert float(np.linalg.norm(c.robot.tcp_position(cmds[-1].q) - target)) < 1e-4
+
+
+def test_gradient_observation_slots(tmp_path: Path) -> None:
+    """A policy trained on ``obstacle_features="gradient"``: the nearest obstacles first, each with its six
+    distance derivatives; an empty slot is far and does not change."""
+    from ippo_ctrl.features import Features
+    from ippo_ctrl.robot.collision import CollisionModel
+
+    kwargs = {"env_kwargs": {"obstacle_features": "gradient"}}
+    policy = RecordingPolicy.make(tmp_path / "g", observation_size=37, **kwargs)
+    controller = Controller(policy, ROBOT)
+    target = np.array([0.45, -0.45, 0.35])
+    obstacles = [Sphere([0.5, -0.2, 0.3]), Sphere([0.2, -0.5, 0.6])]
+    controller.set_target(target)
+    controller.set_obstacles(obstacles)
+    controller.step(RobotState(Q0, np.zeros(6), 0.0))
+    seen = policy.seen[0]
+    full = Features(ROBOT, CollisionModel(ROBOT, obstacles), "gradient")(Q0, target)
+    order = np.argsort(full[16:18])
+    for slot, k in enumerate(order):
+        assert seen[16 + slot] == pytest.approx(full[16 + k], abs=1e-12)
+        np.testing.assert_allclose(seen[19 + 6 * slot : 25 + 6 * slot], full[18 + 6 * k : 24 + 6 * k], atol=1e-12)
+    assert seen[18] == controller.config.far_distance_m
+    np.testing.assert_array_equal(seen[31:37], np.zeros(6))

@@ -40,6 +40,10 @@ SETTINGS = {
         {"mode": "kinematic", "shield": True, "reward": {"w_clearance": 1.0}, "episode_steps": 30},
         60,
     ),
+    "gradient state": (
+        {"mode": "kinematic", "n_obstacles": 3, "obstacle_features": "gradient", "episode_steps": 30},
+        60,
+    ),
     "projection": (
         {"mode": "kinematic", "n_obstacles": 3, "projection_m": 0.03, "projection_penalty": 10.0, "episode_steps": 40},
         60,

@@ -130,3 +130,28 @@ def test_geometry_features_without_obstacles_and_unknown_names(robot: RobotModel
     np.testing.assert_array_equal(features(q, [0.5, -0.5, 0.3]), Features(robot)(q, [0.5, -0.5, 0.3]))
     with pytest.raises(UnknownNameError, match="obstacle_features"):
         Features(robot, obstacle_features="directions")
+
+
+def test_gradient_features_are_the_distances_derivatives(robot: RobotModel) -> None:
+    sampler = SceneSampler(robot, n_obstacles=3)
+    rng = np.random.default_rng(29)
+    names = observation_names(3, "gradient")
+    assert observation_size(3, "gradient") == 37 and len(names) == 37
+    assert names[19:25] == tuple(f"d_obs_1_dq{j}" for j in range(1, 7))
+    h = 1e-6
+    for _ in range(20):
+        scene = sampler.sample(rng)
+        collision = CollisionModel(robot, scene.obstacles)
+        features = Features(robot, collision, obstacle_features="gradient")
+        q = np.asarray(START_Q) + rng.uniform(-0.3, 0.3, size=6)
+        obs = features(q, scene.target)
+        assert obs.shape == (37,) and features.size == 37 and features.names == names
+        np.testing.assert_allclose(obs[:19], Features(robot, collision)(q, scene.target), atol=0)
+        gradient = obs[19:].reshape(3, 6)
+        for j in range(6):  # central differences of d_obs (smooth away from a change of nearest link)
+            step = np.zeros(6)
+            step[j] = h
+            fd = (collision.obstacle_distances(q + step) - collision.obstacle_distances(q - step)) / (2 * h)
+            np.testing.assert_allclose(gradient[:, j], fd, atol=1e-6)
+    empty = Features(robot, CollisionModel(robot), obstacle_features="gradient")
+    np.testing.assert_array_equal(empty(START_Q, [0.5, -0.5, 0.3]), Features(robot)(START_Q, [0.5, -0.5, 0.3]))

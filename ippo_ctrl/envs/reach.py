@@ -116,9 +116,10 @@ class ReachConfig:
             joint constraints against exactly these collisions; the Controller's safety filter does the same
             job in deployment. Obstacles are never shielded: avoiding them is the learned skill. Off by default.
         robot: Shipped robot description (``"ur5e"``: TCP at the flange).
-        obstacle_features: ``"distance"`` (the paper's ``d_obs``, 16 + n values) or ``"geometry"`` (also
-            each obstacle's position relative to the nearest link point and to the TCP, 16 + 7 n values; see
-            :mod:`ippo_ctrl.features`).
+        obstacle_features: ``"distance"`` (the paper's ``d_obs``, 16 + n values), ``"geometry"`` (also each
+            obstacle's position relative to the nearest link point and to the TCP, 16 + 7 n values) or
+            ``"gradient"`` (also each distance's gradient with respect to the joints, 16 + 7 n values); see
+            :mod:`ippo_ctrl.features`.
         replay_collisions: Probability that a reset without options replays a scene (start pose, target,
             obstacles) whose episode had a collision, instead of drawing a new one: the last
             ``REPLAY_SCENES`` such scenes are kept, each replayed once (a collision adds it again). A
@@ -205,7 +206,7 @@ def _shared_structure(name: str) -> CollisionModel:
 def _bounds(robot: RobotModel, n_obstacles: int, obstacle_features: str) -> tuple[np.ndarray, np.ndarray]:
     """Observation bounds: joint limits widened by 0.5 rad (the physics may overshoot a little), positions
     within 2 m of the base (the arm reaches about 1 m), distances and obstacle offsets up to 4 m."""
-    n_geometry = GEOMETRY_VALUES * n_obstacles if obstacle_features == "geometry" else 0
+    n_geometry = GEOMETRY_VALUES * n_obstacles if obstacle_features != "distance" else 0
     low = [*(robot.limits.lower - 0.5).tolist(), *[-2.0] * 6, 0.0, *[-4.0] * 3, *[-1.0] * n_obstacles]
     high = [*(robot.limits.upper + 0.5).tolist(), *[2.0] * 6, 4.0, *[4.0] * 3, *[4.0] * n_obstacles]
     low += [-4.0] * n_geometry
@@ -235,7 +236,7 @@ def _measure(
     n, m = len(envs), cfg.n_obstacles
     ee = np.empty((n, 3))
     d_obs = np.empty((n, m))
-    geometry = np.empty((n, GEOMETRY_VALUES * m)) if cfg.obstacle_features == "geometry" and m else None
+    geometry = np.empty((n, GEOMETRY_VALUES * m)) if cfg.obstacle_features != "distance" and m else None
     clearance = np.empty(n)
     for i, env in enumerate(envs):
         qi = q[i]

@@ -394,6 +394,29 @@ class CollisionModel:
         results = self._nearest_to_obstacles(q)
         return [r.min_distance for r in results], [r.getNearestPoint1() for r in results]
 
+    def _obstacle_witness_pairs(
+        self, q: np.ndarray
+    ) -> tuple[list[float], list[np.ndarray], list[np.ndarray], np.ndarray]:
+        """Per obstacle, its nearest (feature link, obstacle) pair at ``q``: the distance [m], the witness point
+        on the link [m], Coal's normal from the link toward the obstacle, and the link's frame id (array)."""
+        model, data, gm = self.robot.model, self.robot.data, self.geometry_model
+        if not self._feature_data:
+            pin.forwardKinematics(model, data, q)
+            return [], [], [], np.empty(0, dtype=int)
+        first, *rest = self._feature_data
+        results = self._feature_results
+        index = [pin.computeDistances(model, data, gm, first, q)]
+        for gd in rest:
+            pin.updateGeometryPlacements(model, data, gm, gd)
+            index.append(pin.computeDistances(gm, gd))
+        nearest = [results[k][i] for k, i in enumerate(index)]
+        return (
+            [r.min_distance for r in nearest],
+            [r.getNearestPoint1() for r in nearest],
+            [r.normal for r in nearest],
+            self._pair_frame[index],
+        )
+
     def _nearest_to_obstacles(self, q: np.ndarray) -> list[coal.DistanceResult]:
         """Per obstacle, Coal's result for its nearest (feature link, obstacle) pair at ``q`` (live views,
         valid until the next query). The hot path of every env step and control cycle: one Pinocchio call
