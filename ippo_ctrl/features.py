@@ -31,7 +31,9 @@ starts 2 to 8 cm from an obstacle, where no state helps a policy bounded to 0.1 
 **Distance gradients (beyond the paper).** ``obstacle_features="gradient"`` appends, after ``d_obs``, six
 values per obstacle: ``d d_obs_k / d q``, how fast each joint closes (negative) or opens the gap to obstacle
 ``k`` [m/rad], from the witness point on the nearest link and its Jacobian (``d_obs_k_dq1 .. d_obs_k_dq6``;
-16 + 7 n values). It says in joint space, where the policy acts, which way is clear.
+16 + 7 n values). It says in joint space, where the policy acts, which way is clear. Measured (IPPO, 1.2e6
+kinematic steps, the shipped card's other flags, 300 validation episodes): 83.3-85.0 % within 50 mm with
+16.7-20.0 % collisions over the run's snapshots, no better than the paper's state.
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ from ippo_ctrl import _validate
 from ippo_ctrl.exceptions import InvalidInputError
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import RobotModel
+from ippo_ctrl.safety._pair_rows import closing_rates
 
 BASE_NAMES = (
     *(f"q{i}" for i in range(1, 7)),
@@ -191,8 +194,6 @@ class Features:
     def _gradient_parts(self, q: np.ndarray) -> tuple[np.ndarray, list[float], np.ndarray | None]:
         """``parts`` of the ``"gradient"`` state: per obstacle, ``d d_obs / d q`` = ``-n^T J_p`` at the witness
         point ``p`` of its nearest link (``n`` the unit normal toward the obstacle), (n_obstacles * 6,)."""
-        from ippo_ctrl.safety._pair_rows import closing_rates
-
         assert self.collision is not None
         d_obs, points, normals, frames = self.collision._obstacle_witness_pairs(q)  # runs FK at q
         ee = self.robot.tcp_position_now()
