@@ -1,4 +1,5 @@
-"""Time the observation pieces: the paper's d_obs feature, the whole 19-value observation, the all-pairs query.
+"""Time the observation pieces: the paper's d_obs feature, the whole 19-value observation (and the 37-value
+geometry and gradient states), the all-pairs query.
 
 Each figure is the median over ``--repeats`` blocks of ``--calls`` calls, at seeded random configurations and
 scenes, on one core. Writes ``benchmarks/results/features.json``.
@@ -49,6 +50,8 @@ def main() -> None:
     scene = sample_scene(rng, robot=robot, n_obstacles=3)
     collision = CollisionModel(robot, scene.obstacles)
     features = Features(robot, collision)
+    geometry = Features(robot, collision, "geometry")
+    gradient = Features(robot, collision, "gradient")
     qs = np.asarray(START_Q) + rng.uniform(-0.5, 0.5, size=(args.calls, robot.nq))
     qs_list = list(qs)  # one ready float64 array per call, as a control loop would hand them over
 
@@ -58,6 +61,12 @@ def main() -> None:
         ),
         "observation, 19 values (FK + TCP + d_obs + assembly)": per_call_us(
             lambda i: features(qs_list[i], scene.target), args.calls, args.repeats
+        ),
+        "observation, 37 values, geometry state (19 values + 6 per obstacle)": per_call_us(
+            lambda i: geometry(qs_list[i], scene.target), args.calls, args.repeats
+        ),
+        "observation, 37 values, gradient state (19 values + each d_obs's joint gradient)": per_call_us(
+            lambda i: gradient(qs_list[i], scene.target), args.calls, args.repeats
         ),
         f"all pairs ({len(collision.pairs)} pairs: distance, witness points, normal)": per_call_us(
             lambda i: collision.all_distances(qs_list[i]), max(args.calls // 10, 1), args.repeats
