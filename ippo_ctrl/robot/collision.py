@@ -399,17 +399,8 @@ class CollisionModel:
     ) -> tuple[list[float], list[np.ndarray], list[np.ndarray], np.ndarray]:
         """Per obstacle, its nearest (feature link, obstacle) pair at ``q``: the distance [m], the witness point
         on the link [m], Coal's normal from the link toward the obstacle, and the link's frame id (array)."""
-        model, data, gm = self.robot.model, self.robot.data, self.geometry_model
-        if not self._feature_data:
-            pin.forwardKinematics(model, data, q)
-            return [], [], [], np.empty(0, dtype=int)
-        first, *rest = self._feature_data
-        results = self._feature_results
-        index = [pin.computeDistances(model, data, gm, first, q)]
-        for gd in rest:
-            pin.updateGeometryPlacements(model, data, gm, gd)
-            index.append(pin.computeDistances(gm, gd))
-        nearest = [results[k][i] for k, i in enumerate(index)]
+        index = self._nearest_pairs(q)
+        nearest = [self._feature_results[k][i] for k, i in enumerate(index)]
         return (
             [r.min_distance for r in nearest],
             [r.getNearestPoint1() for r in nearest],
@@ -419,19 +410,25 @@ class CollisionModel:
 
     def _nearest_to_obstacles(self, q: np.ndarray) -> list[coal.DistanceResult]:
         """Per obstacle, Coal's result for its nearest (feature link, obstacle) pair at ``q`` (live views,
-        valid until the next query). The hot path of every env step and control cycle: one Pinocchio call
-        per obstacle does the work (the first also runs FK into the robot's ``data``)."""
+        valid until the next query)."""
+        # results[k][index[k]] for each obstacle k; map is the cheapest form of it on this hot path
+        return list(map(list.__getitem__, self._feature_results, self._nearest_pairs(q)))
+
+    def _nearest_pairs(self, q: np.ndarray) -> list[int]:
+        """Per obstacle, the index (in :attr:`pairs`) of its nearest (feature link, obstacle) pair at ``q``; the
+        results of ``_feature_results`` hold their distances afterwards. The hot path of every env step and
+        control cycle: one Pinocchio call per obstacle does the work (the first also runs FK into the robot's
+        ``data``)."""
         model, data, gm = self.robot.model, self.robot.data, self.geometry_model
         if not self._feature_data:
             pin.forwardKinematics(model, data, q)
             return []
         first, *rest = self._feature_data
-        results = self._feature_results
-        out = [results[0][pin.computeDistances(model, data, gm, first, q)]]
-        for k, gd in enumerate(rest, start=1):
+        index = [pin.computeDistances(model, data, gm, first, q)]
+        for gd in rest:
             pin.updateGeometryPlacements(model, data, gm, gd)
-            out.append(results[k][pin.computeDistances(gm, gd)])
-        return out
+            index.append(pin.computeDistances(gm, gd))
+        return index
 
     def all_distances(self, q: object) -> Distances:
         """Every pair's signed distance, witness points and normal at ``q`` [rad] (see :class:`Distances`)."""
