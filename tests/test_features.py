@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 import pytest
 
@@ -17,7 +19,7 @@ from ippo_ctrl.features import (
 )
 from ippo_ctrl.robot import CollisionModel, RobotModel
 from ippo_ctrl.robot.collision import FEATURE_LINKS
-from ippo_ctrl.scene import START_Q, SceneSampler
+from ippo_ctrl.scene import START_Q, Scene, SceneSampler
 from tests.dh_oracle import dh_frames
 
 
@@ -75,19 +77,29 @@ def test_observation_follows_obstacle_updates(robot: RobotModel) -> None:
     assert before[17] != after[17] and before[18] != after[18]
 
 
-def test_geometry_features_place_each_obstacle(robot: RobotModel) -> None:
+def _extended_observations(
+    robot: RobotModel, obstacle_features: str, rng: np.random.Generator, count: int = 20
+) -> Iterator[tuple[Scene, CollisionModel, np.ndarray, np.ndarray]]:
+    """``count`` seeded scenes and configurations near the start with their 37-value observation, each
+    checked for its size and names and for starting with the paper's 19 values: (scene, collision, q, obs)."""
     sampler = SceneSampler(robot, n_obstacles=3)
+    for _ in range(count):
+        scene = sampler.sample(rng)
+        collision = CollisionModel(robot, scene.obstacles)
+        features = Features(robot, collision, obstacle_features=obstacle_features)
+        q = np.asarray(START_Q) + rng.uniform(-0.3, 0.3, size=6)
+        obs = features(q, scene.target)
+        assert obs.shape == (37,) and features.size == 37
+        assert features.names == observation_names(3, obstacle_features)
+        np.testing.assert_allclose(obs[:19], Features(robot, collision)(q, scene.target), atol=0)
+        yield scene, collision, q, obs
+
+
+def test_geometry_features_place_each_obstacle(robot: RobotModel) -> None:
     rng = np.random.default_rng(23)
     assert observation_size(3, "geometry") == 37 and len(observation_names(3, "geometry")) == 37
     assert observation_names(3, "geometry")[19:25] == tuple(f"obs_1_{s}" for s in ("wx", "wy", "wz", "cx", "cy", "cz"))
-    for _ in range(20):
-        scene = sampler.sample(rng)
-        collision = CollisionModel(robot, scene.obstacles)
-        features = Features(robot, collision, obstacle_features="geometry")
-        q = np.asarray(START_Q) + rng.uniform(-0.3, 0.3, size=6)
-        obs = features(q, scene.target)
-        assert obs.shape == (37,) and features.size == 37 and features.names == observation_names(3, "geometry")
-        np.testing.assert_allclose(obs[:19], Features(robot, collision)(q, scene.target), atol=0)
+    for scene, _, q, obs in _extended_observations(robot, "geometry", rng):
         ee = dh_frames(q)[-1][:3, 3]
         for k, sphere in enumerate(scene.obstacles):
             witness, offset = obs[19 + 6 * k : 22 + 6 * k], obs[22 + 6 * k : 25 + 6 * k]
@@ -133,20 +145,11 @@ def test_geometry_features_without_obstacles_and_unknown_names(robot: RobotModel
 
 
 def test_gradient_features_are_the_distances_derivatives(robot: RobotModel) -> None:
-    sampler = SceneSampler(robot, n_obstacles=3)
-    rng = np.random.default_rng(29)
     names = observation_names(3, "gradient")
     assert observation_size(3, "gradient") == 37 and len(names) == 37
     assert names[19:25] == tuple(f"d_obs_1_dq{j}" for j in range(1, 7))
     h = 1e-6
-    for _ in range(20):
-        scene = sampler.sample(rng)
-        collision = CollisionModel(robot, scene.obstacles)
-        features = Features(robot, collision, obstacle_features="gradient")
-        q = np.asarray(START_Q) + rng.uniform(-0.3, 0.3, size=6)
-        obs = features(q, scene.target)
-        assert obs.shape == (37,) and features.size == 37 and features.names == names
-        np.testing.assert_allclose(obs[:19], Features(robot, collision)(q, scene.target), atol=0)
+    for _, collision, q, obs in _extended_observations(robot, "gradient", np.random.default_rng(29)):
         gradient = obs[19:].reshape(3, 6)
         for j in range(6):  # central differences of d_obs (smooth away from a change of nearest link)
             step = np.zeros(6)

@@ -565,7 +565,7 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
             table_self = np.array([structure.min_distance(qi) for qi in q_new])
         reward = reach_rewards(error, d_obs, collision, env0._reward, table_self)
         if env0._projection is not None:
-            reward = np.where(shielded, reward - penalty, reward)
+            reward = reward - penalty  # 0 where the projection left the step alone
         success = error < cfg.success_threshold_m
         terminated = success | collision if cfg.terminate_on_collision else success
         steps = np.empty(n, dtype=np.int64)
