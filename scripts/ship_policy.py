@@ -5,6 +5,10 @@
 The evaluation runs on the copied files (``ippo-ctrl eval --policy NAME``), so the figures in the model card
 are what a user loading ``Controller.from_pretrained(NAME)`` gets. The card records the training command, seed,
 steps, wall time and machine from the run's ``train_result.json``.
+
+A student of ``experiments/distill_projection.py`` ships the same way: RUN is then a folder whose
+``snapshots/<round>/`` hold the students (each with its ``distill_result.json``), and the card records both
+the teacher's training run (found through ``distill_result.json``) and the distillation.
 """
 
 from __future__ import annotations
@@ -27,6 +31,41 @@ def _table(result: dict) -> str:
     return "\n".join(rows)
 
 
+def _distillation(distill: dict, teacher_config: dict, record: dict, args: argparse.Namespace) -> list[str]:
+    """The card's lines on the teacher snapshot and the distillation that made the shipped student."""
+    last = distill["last"]
+    teacher = Path(distill["teacher"])
+    if teacher.is_relative_to(REPO):
+        teacher = teacher.relative_to(REPO)
+    if "teacher_commit" in distill:  # the teacher was a shipped policy, maybe the one this folder replaces
+        teacher_text = f"`{teacher}` as committed in {distill['teacher_commit']}"
+    else:
+        teacher_text = f"`{teacher}`"
+    lines = [
+        f"- teacher: {teacher_text}, the run's policy at {teacher_config['steps']:,} of its {record['steps']:,} steps",
+        "",
+        "## Distillation",
+        "",
+        f"- command: `{distill['command']}`",
+        f"- rounds: {distill['rounds']}; labelled states: {distill['labels']:,}; wall time: "
+        f"{distill['wall_time_s'] / 60:.1f} min (one core)",
+        f"- machine: {distill['machine']}; started {distill['started']}",
+        f"- last round's own validation ({last['round']}): {100 * last['validation_success_50mm']:.1f} % within "
+        f"50 mm without a collision, collisions {100 * last['validation_collisions']:.1f} %",
+        "- record: `distill_result.json`",
+    ]
+    selection = args.run / "selection.json"
+    if args.snapshot and selection.is_file():  # written by `ippo-ctrl select RUN`
+        shutil.copy2(selection, REPO / "policies" / args.name / "selection.json")
+        chosen = json.loads(selection.read_text())
+        rank = [row["name"] for row in chosen["ranked"]].index(f"snapshots/{args.snapshot}") + 1
+        lines.append(
+            f"- shipped: round {args.snapshot}, chosen by `{chosen['command']}`: rank {rank} of "
+            f"{len(chosen['ranked'])} on validation seeds {chosen['seeds'][0]}-{chosen['seeds'][1]} (`selection.json`)"
+        )
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run", type=Path, help="training run folder (with policy/ and train_result.json)")
@@ -41,16 +80,23 @@ def main() -> None:
     )
     args = parser.parse_args()
 
-    record = json.loads((args.run / "train_result.json").read_text())
+    source = args.run / "snapshots" / args.snapshot if args.snapshot else args.run / "policy"
+    distill_file = source / "distill_result.json"
+    distill = json.loads(distill_file.read_text()) if distill_file.is_file() else None
+    training_run = Path(distill["teacher_run"]) if distill else args.run
+    # Read everything first: the teacher may be the very policy this replaces.
+    kept = {name: (training_run / name).read_bytes() for name in ("metrics.csv", "train_result.json")}
+    kept |= {name: (source / name).read_bytes() for name in ("weights.npz", "config.json")}
+    if distill:
+        kept["distill_result.json"] = distill_file.read_bytes()
+        teacher_config = json.loads((Path(distill["teacher"]) / "config.json").read_text())
+    record = json.loads(kept["train_result.json"])
     dest = REPO / "policies" / args.name
     if dest.exists():
         shutil.rmtree(dest)
     dest.mkdir(parents=True)
-    source = args.run / "snapshots" / args.snapshot if args.snapshot else args.run / "policy"
-    for name in ("weights.npz", "config.json"):
-        shutil.copy2(source / name, dest / name)
-    for name in ("metrics.csv", "train_result.json"):
-        shutil.copy2(args.run / name, dest / name)
+    for name, content in kept.items():
+        (dest / name).write_bytes(content)
 
     results = {}
     for mode in args.eval_mode:
@@ -61,13 +107,20 @@ def main() -> None:
         results[mode] = (json.loads((out / "eval.json").read_text()), " ".join(["ippo-ctrl", *cmd[3:]]))
 
     cfg = record["config"]
+    if distill:
+        made = (
+            "trained by this repository's trainer (the teacher) and distilled through the env's step projection "
+            "by `experiments/distill_projection.py` (see Distillation)"
+        )
+    else:
+        made = "trained by this repository's trainer"
     lines = [
         f"# {args.name}",
         "",
-        f"IPPO policy for `{cfg['env_id']}` (env settings `{json.dumps(cfg['env_kwargs'])}`), trained by this "
-        "repository's trainer. Every figure below comes from evaluating the files in this folder.",
+        f"IPPO policy for `{cfg['env_id']}` (env settings `{json.dumps(cfg['env_kwargs'])}`), {made}. Every "
+        "figure below comes from evaluating the files in this folder.",
         "",
-        "## Training run",
+        "## Training run" + (" of the teacher" if distill else ""),
         "",
         f"- command: `{record['command']}`",
         f"- algorithm: `{cfg['algo']}` (AEP {cfg['aep']}, likelihood `{cfg['aep_likelihood']}`, policy feedback "
@@ -81,7 +134,9 @@ def main() -> None:
         f"(linear decay {cfg['anneal_lr']}); entropy {cfg['ent_coef']}; initial log-std {cfg['log_std_init']}",
         "- full config: `train_result.json`; learning curve: `metrics.csv`",
     ]
-    if args.snapshot:
+    if distill:
+        lines += _distillation(distill, teacher_config, record, args)
+    elif args.snapshot:
         shipped_steps = json.loads((dest / "config.json").read_text())["steps"]
         lines.append(f"- shipped: the run's snapshot at {shipped_steps:,} of its {record['steps']:,} steps")
         selection = args.run / "selection.json"

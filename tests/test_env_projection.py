@@ -68,6 +68,26 @@ def test_the_projection_is_the_nearest_increment_that_keeps_the_clearance() -> N
     assert near.size > 0
 
 
+def test_the_rows_are_the_first_order_distances() -> None:
+    """``rows(q)``: one row per pair in reach, ``h`` its distance less the clearance, ``g`` its closing rate."""
+    env = UR5eReachObstacles(mode="kinematic", projection_m=CLEARANCE)
+    q, dq = _scene_with_an_obstacle_in_the_way(env)
+    projection = env._projection
+    assert isinstance(projection, StepProjection)
+    g, h = projection.rows(q)
+    _, near = env._collision.near_set(q, projection.influence_m, jacobians=True)
+    assert g.shape == (near.size, 6) and np.allclose(h, near.distance - CLEARANCE)
+    tightest = int(np.argmin(h))
+    assert h[tightest] == pytest.approx(env._collision.min_distance(q) - CLEARANCE)
+    for scale in (1e-3, 1e-2):  # the nearest pair's distance after a small step, to first order
+        dx = scale * dq / STEP
+        predicted = h[tightest] + CLEARANCE - g[tightest] @ dx
+        assert env._collision.obstacle_distances(q + dx)[0] == pytest.approx(predicted, abs=0.02 * scale)
+    assert projection.project(dq, g, h, -STEP * np.ones(6), STEP * np.ones(6)) == pytest.approx(
+        projection(q, dq, -STEP * np.ones(6), STEP * np.ones(6))
+    )
+
+
 def test_the_env_slides_along_the_obstacle_and_pays_for_the_change() -> None:
     kwargs = {"mode": "kinematic", "projection_m": CLEARANCE, "projection_penalty": 10.0}
     env = UR5eReachObstacles(**kwargs)

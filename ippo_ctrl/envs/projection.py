@@ -45,24 +45,33 @@ class StepProjection:
         self.collision = collision
         self.clearance_m = float(clearance_m)
         self.influence_m = float(clearance_m + reach_m)
-        self._eye = np.eye(robot.nq)
 
     def __call__(self, q: np.ndarray, dq: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
         """The projected increment [rad] for joint positions ``q``, requested increment ``dq`` and bounds
         ``lb <= x <= ub`` (which ``dq`` keeps). ``dq`` itself when it keeps every row; zero (stay put, which
         never closes a gap in a still scene) when no increment keeps them all."""
+        g, h = self.rows(q)
+        return self.project(dq, g, h, lb, ub)
+
+    def rows(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The rows ``g x <= h`` at joint positions ``q``: shapes (m, nq) and (m,), one per pair in reach."""
         _, near = self.collision.near_set(q, self.influence_m, jacobians=True)
         if near.size == 0:
-            return dq
+            return np.zeros((0, self.robot.nq)), np.zeros(0)
         normals, _ = unit_normals(near)
         g = closing_rates(self.robot, near.frame, near.point_robot, normals)
         start, stop = near.bounds.get("self", (0, 0))
         if stop > start:  # both capsules move: the rate is the difference of their witness points' rates
             cut = slice(start, stop)
             g[cut] -= closing_rates(self.robot, near.other_frame[cut], near.point_other[cut], normals[cut])
-        h = near.distance - self.clearance_m
-        if float(np.max(g @ dq - h)) <= 0.0:
+        return g, near.distance - self.clearance_m
+
+    @staticmethod
+    def project(dq: np.ndarray, g: np.ndarray, h: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
+        """The nearest increment to ``dq`` within ``lb <= x <= ub`` that keeps the rows ``g x <= h`` of
+        :meth:`rows`: ``dq`` itself when it keeps them, zero when no increment does."""
+        if h.size == 0 or float(np.max(g @ dq - h)) <= 0.0:
             return dq
-        qp = QP(self._eye, -dq, g, h, lb, ub, ())
+        qp = QP(np.eye(dq.shape[0]), -dq, g, h, lb, ub, ())
         solution = solve_qp(qp)
         return solution.x if solution.x is not None else np.zeros_like(dq)
