@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ippo_ctrl.exceptions import IppoCtrlError
+from ippo_ctrl.exceptions import ConfigurationError, IppoCtrlError
 from ippo_ctrl.rl.evaluate import EVAL_SEED_BASE, VALIDATION_SEED_BASE
 
 
@@ -100,9 +100,16 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     policy = Policy.load(path) if (path / "config.json").is_file() else Policy.from_pretrained(args.policy)
     config = EvalConfig(episodes=args.episodes, env_kwargs=_env_kwargs(args), seed=args.seed)
     out = args.out or (path if path.is_dir() else Path("runs/eval") / args.policy)
-    result = evaluate(policy, config, out=out, plot_name=args.policy if args.plot else None)
+    name = args.policy
+    if args.network_alone:
+        if policy.clearance_layer is None:
+            raise ConfigurationError(f"--network-alone: {args.policy} has no clearance layer to leave out")
+        policy.clearance_layer = None  # Policy.act is now Policy.act_network
+        out = args.out or out / "network_alone"
+        name += " (network alone)"
+    result = evaluate(policy, config, out=out, plot_name=name if args.plot else None)
     fe = result["final_error_mm"]
-    print(f"{args.policy}: {result['episodes']} episodes on {result['env_id']} {result['env_kwargs']}")
+    print(f"{name}: {result['episodes']} episodes on {result['env_id']} {result['env_kwargs']}")
     print("threshold [mm]  success [%]  steps to reach")
     for row in result["thresholds"]:
         print(f"{row['threshold_mm']:>14.0f}  {100 * row['success_rate']:>11.1f}  {row['mean_steps_to_reach']:>14.1f}")
@@ -277,6 +284,12 @@ def build_parser() -> argparse.ArgumentParser:
         "run's snapshots, validate on another range (e.g. 2147600000) and keep the protocol's for the final score",
     )
     ev.add_argument("--plot", action="store_true", help="also write eval.png")
+    ev.add_argument(
+        "--network-alone",
+        action="store_true",
+        help="score a policy trained with a clearance layer without it, the network's own actions "
+        "(default out: <default>/network_alone)",
+    )
     ev.set_defaults(func=_cmd_eval)
 
     select = sub.add_parser(

@@ -98,13 +98,17 @@ def main() -> None:
     for name, content in kept.items():
         (dest / name).write_bytes(content)
 
+    layer = json.loads(kept["config.json"]).get("clearance_layer")
+    runs = [(f"{mode} mode", f"eval_{mode}", ["--mode", mode]) for mode in args.eval_mode]
+    if layer:  # also the network without its layer, for comparison
+        runs.append(("network alone, kinematic mode", "eval_network_alone", ["--mode", "kinematic", "--network-alone"]))
     results = {}
-    for mode in args.eval_mode:
-        out = dest / f"eval_{mode}"
+    for title, folder, extra in runs:
+        out = dest / folder
         cmd = [sys.executable, "-m", "ippo_ctrl.cli", "eval", "--policy", args.name, "--episodes", str(args.episodes)]
-        cmd += ["--mode", mode, "--out", str(out.relative_to(REPO)), "--plot"]
+        cmd += [*extra, "--out", str(out.relative_to(REPO)), "--plot"]
         subprocess.run(cmd, check=True, cwd=REPO)
-        results[mode] = (json.loads((out / "eval.json").read_text()), " ".join(["ippo-ctrl", *cmd[3:]]))
+        results[title] = (json.loads((out / "eval.json").read_text()), " ".join(["ippo-ctrl", *cmd[3:]]), folder)
 
     cfg = record["config"]
     if distill:
@@ -148,13 +152,21 @@ def main() -> None:
                 f"- chosen by `{chosen['command']}`: rank {rank} of {len(chosen['ranked'])} on validation seeds "
                 f"{chosen['seeds'][0]}-{chosen['seeds'][1]} (`selection.json`)"
             )
+    if layer:  # the policy's last layer, which the env applied in training and Policy.act applies itself
+        structure = f", the table and self pairs of `{layer['robot']}`" if layer.get("robot") else ""
+        lines.append(
+            f"- last layer: a clearance projection (`ClearanceLayer`, `clearance_layer` in `config.json`): each "
+            f"joint increment is moved to the nearest one whose first-order distances keep "
+            f"{100 * layer['clearance_m']:.0f} cm from the {layer['n_obstacles']} obstacles (rows from the "
+            f"observation's distance gradients){structure}; applied to every training step and by `Policy.act`"
+        )
     if args.notes:
         lines += ["", "## Notes", "", args.notes]
-    for mode, (result, cmd) in results.items():
+    for title, (result, cmd, folder) in results.items():
         fe = result["final_error_mm"]
         lines += [
             "",
-            f"## Evaluation, {mode} mode",
+            f"## Evaluation, {title}",
             "",
             f"`{cmd}`: {result['episodes']} episodes, seeds {result['seeds'][0]}-{result['seeds'][1]} (never used in "
             f"training), deterministic actions, 100 steps each. Final error mean {fe['mean']:.2f} mm, std "
@@ -163,7 +175,7 @@ def main() -> None:
             "",
             _table(result),
             "",
-            f"![evaluation, {mode} mode](eval_{mode}/eval.png)",
+            f"![evaluation, {title}]({folder}/eval.png)",
         ]
     (dest / "MODEL_CARD.md").write_text("\n".join(lines) + "\n")
     print(f"shipped {dest}")

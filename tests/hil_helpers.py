@@ -23,8 +23,8 @@ B = TypeVar("B", bound=Backend)
 LOOP_POLICY = "ur5e_reach_obstacles"
 #: The closed-loop hardware tests' scene: the arm slides along an obstacle at the 20 mm clearance, the filter
 #: active (as in test_closed_loop).
-LOOP_SEED = 1001
-#: The cycle at which the fault tests strike: 0.3 s into the reach, the arm moving at ~0.6 rad/s.
+LOOP_SEED = 1008
+#: The cycle at which the fault tests strike: 0.3 s into the reach, the arm moving at ~0.8 rad/s.
 FAULT_CYCLE = 150
 
 #: The ports ur-rtde 1.6.5 dials, fixed: RTDE, dashboard, script upload (the control interface needs all three).

@@ -109,3 +109,20 @@ def test_select_ranks_a_runs_snapshots_on_validation_seeds(tmp_path: Path, capsy
     assert "overlap the protocol's" in capsys.readouterr().err
     assert main(["select", str(tmp_path / "check")]) == 2
     assert "no snapshots" in capsys.readouterr().err
+
+
+def test_eval_scores_a_layered_policy_with_and_without_its_layer(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--network-alone`` leaves the clearance layer out (and is refused for a policy without one)."""
+    assert main(["eval", "--policy", "ur5e_reach", "--episodes", "1", "--network-alone"]) == 2
+    assert "has no clearance layer" in capsys.readouterr().err
+    out = tmp_path / "eval"
+    args = ["eval", "--policy", "ur5e_reach_obstacles", "--episodes", "3", "--mode", "kinematic"]
+    assert main([*args, "--out", str(out / "layered")]) == 0
+    assert main([*args, "--out", str(out / "alone"), "--network-alone"]) == 0
+    assert "(network alone)" in capsys.readouterr().out
+    layered = json.loads((out / "layered" / "eval.json").read_text())
+    alone = json.loads((out / "alone" / "eval.json").read_text())
+    assert layered["episodes"] == alone["episodes"] == 3
+    assert layered["final_error_mm"] != alone["final_error_mm"]  # the layer changes some of the steps

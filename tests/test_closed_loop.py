@@ -54,9 +54,9 @@ def test_scene_for_seed_is_the_env_scene() -> None:
         env.close()
 
 
-@pytest.mark.parametrize("seed", [1001, 1002])
+@pytest.mark.parametrize("seed", [1008, 1002])
 def test_hybrid_reaches_2_mm_without_contact(hybrid_loop: ClosedLoop, seed: int) -> None:
-    """Seed 1001 slides along an obstacle at the 20 mm clearance (filter active); 1002 has a free path."""
+    """Seed 1008 slides along an obstacle at the 20 mm clearance (filter active); 1002 has a free path."""
     result = hybrid_loop.run(scene_for_seed(seed, hybrid_loop.robot), seed=seed)
     tolerance = hybrid_loop.controller.config.tracking_tolerance_rad
     assert result.success[2.0] and result.success[50.0]
@@ -68,7 +68,7 @@ def test_hybrid_reaches_2_mm_without_contact(hybrid_loop: ClosedLoop, seed: int)
     clearance = hybrid_loop.controller.config.safety.obstacle_clearance_m
     assert result.min_clearance_m >= min(clearance, 0.01) - 1e-6  # table clearance is 10 mm
     assert result.sim_min_obstacle_clearance_m >= clearance - SIM_MARGIN_M - 1e-6
-    if seed == 1001:
+    if seed == 1008:
         assert result.statuses.get("limited", 0) > 100  # the filter did work here
         assert result.sim_min_obstacle_clearance_m < 0.03
 

@@ -256,13 +256,14 @@ def test_a_tracked_target_continues_the_reach_and_a_jump_starts_a_new_one(tmp_pa
 
 
 def test_a_blocked_task_keeps_the_task_with_the_free_joints() -> None:
-    """A closed-loop benchmark scene where the task term's own joint velocity runs into an obstacle 10 mm
-    short of the target: projected onto the safe set it stops there; with the task in the filter's objective
-    (``task_weight``) the joints the TCP position leaves free carry it around. Ideal robot, stall detector off."""
+    """A closed-loop benchmark scene where the policy stops about 8 cm short, behind an obstacle, and the task
+    term, handed the lead by the stall detector, runs into the obstacle with its own joint velocity: projected
+    onto the safe set it stops about 8 mm short; with the task in the filter's objective (``task_weight``) the
+    joints the TCP position leaves free carry it around. Ideal robot."""
     errors = {}
     for weight in (0.0, 100.0):
         c = Controller.from_pretrained(
-            "ur5e_reach_obstacles", config=ControllerConfig(mode="hybrid", stall_s=None, task_weight=weight)
+            "ur5e_reach_obstacles", config=ControllerConfig(mode="hybrid", stall_s=1.0, task_weight=weight)
         )
         scene = scene_on(c, 2147496163)
         cmds = run(c, 5000)

@@ -216,3 +216,17 @@ def test_a_short_run_learns_to_ask_for_the_projected_step(tmp_path: Path) -> Non
     first, last = rows[0]["imitation_loss"], rows[-1]["imitation_loss"]
     # stated margin: the squared gap to the projected step falls to at most half of the first update's
     assert last <= 0.5 * first, (first, last)
+
+
+def test_a_policy_trained_with_the_clearance_layer_is_exported_with_it(tmp_path: Path) -> None:
+    env_kwargs = {**PROJECTED, "obstacle_features": "gradient", "projection_rows": "observation"}
+    cfg = small_config(
+        env_id="ippo_ctrl/UR5eReachObstacles-v0", env_kwargs=env_kwargs, total_steps=1024, checkpoint_every=1024
+    )
+    Trainer(cfg, tmp_path).train(progress=False)
+    policy = Policy.load(tmp_path / "policy")
+    layer = policy.clearance_layer
+    assert layer is not None and layer.clearance_m == 0.03 and layer.n_obstacles == 3
+    plain = small_config(env_id="ippo_ctrl/UR5eReachObstacles-v0", env_kwargs=PROJECTED, total_steps=512)
+    Trainer(plain, tmp_path / "plain").train(progress=False)
+    assert Policy.load(tmp_path / "plain" / "policy").clearance_layer is None  # the pair rows stay in training

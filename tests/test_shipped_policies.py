@@ -12,7 +12,7 @@ from ippo_ctrl._resources import data_dir
 from ippo_ctrl.rl.evaluate import EvalConfig, evaluate
 from ippo_ctrl.rl.policy import Policy
 
-SHIPPED = {"ur5e_reach": 16, "ur5e_reach_obstacles": 19}
+SHIPPED = {"ur5e_reach": 16, "ur5e_reach_obstacles": 37}
 
 
 @pytest.mark.parametrize(("name", "size"), SHIPPED.items())

@@ -93,10 +93,10 @@ def test_config_is_validated() -> None:
 
 
 def test_hybrid_reaches_2_mm_in_mujoco() -> None:
-    """Seed 1001 (as tests/test_closed_loop.py in PyBullet): the hybrid controller ends within 2 mm in MuJoCo."""
+    """Seed 1008 (as tests/test_closed_loop.py in PyBullet): the hybrid controller ends within 2 mm in MuJoCo."""
     controller = Controller.from_pretrained("ur5e_reach_obstacles", config=ControllerConfig(mode="hybrid"))
     with MuJoCoClosedLoop(controller, ClosedLoopConfig(duration_s=4.0)) as loop:
-        result = loop.run(scene_for_seed(1001, loop.robot), seed=1001)
+        result = loop.run(scene_for_seed(1008, loop.robot), seed=1008)
     assert result.success[2.0] and result.success[50.0]
     assert result.final_error_m < 2e-3
     assert result.stop_reason == "" and set(result.statuses) <= {"ok", "limited"}

@@ -1,4 +1,4 @@
-"""Projection of one env step onto the steps that keep the robot clear: a training device.
+"""Projection of one env step onto the steps that keep the robot clear: a training device, and a policy layer.
 
 :class:`StepProjection` replaces a step's joint increment ``dq`` [rad] by the nearest increment (least
 squares in joint space) whose first-order distances keep every pair of the env's
@@ -17,16 +17,28 @@ During training it lets the policy find out, step by step and by how much, which
 into something: the env subtracts a penalty proportional to the change (``ReachConfig.projection_penalty``),
 and the episode goes on along the obstacle instead of ending at the first contact. Evaluation turns it off
 (:data:`ippo_ctrl.envs.reach.TRAINING_ONLY`): the policy must then keep clear on its own.
+
+:class:`ClearanceLayer` is the same projection with rows that the observation gives (the obstacles' distance
+gradients, and the table and self pairs at the observed joint positions), so that it can be the policy's own
+last layer: applied by the env in training (``projection_rows="observation"``) and by
+:meth:`ippo_ctrl.rl.policy.Policy.act` afterwards.
 """
 
 from __future__ import annotations
 
+import functools
+from dataclasses import asdict, dataclass
+from typing import Any
+
 import numpy as np
 
+from ippo_ctrl.features import observation_size
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.safety._pair_rows import closing_rates, unit_normals
 from ippo_ctrl.safety.filter import QP, solve_qp
+
+_D_OBS_START = observation_size(0)  # the observation's d_obs values start here
 
 
 class StepProjection:
@@ -75,3 +87,90 @@ class StepProjection:
         qp = QP(np.eye(dq.shape[0]), -dq, g, h, lb, ub, ())
         solution = solve_qp(qp)
         return solution.x if solution.x is not None else np.zeros_like(dq)
+
+
+@dataclass(frozen=True)
+class ClearanceLayer:
+    """A policy's last layer: its joint increment projected onto clearance rows that its observation gives.
+
+    With ``obstacle_features="gradient"`` the observation holds, per obstacle, the distance ``d_k`` to the
+    nearest link and its gradient ``dd_k/dq``, so ``d_k + (dd_k/dq) x >= clearance_m`` is each obstacle's
+    first-order clearance after an increment ``x``; with ``robot`` named, the table and self pairs of that
+    robot at the observation's joint positions add their rows (:meth:`StepProjection.rows`, from the robot
+    model alone: the table and the arm do not move). The layer returns the nearest increment that keeps
+    every row (:meth:`StepProjection.project`, the step bound and the joint limits as bounds): a function of
+    the observation and the network's action alone, which the policy applies itself at deployment and which
+    the env applies during training (``ReachConfig.projection_rows="observation"``), so that PPO learns the
+    policy it ships. Unlike the env's pair projection it sees one pair per obstacle, the nearest.
+
+    Args:
+        clearance_m: Smallest first-order distance the rows keep [m], > 0.
+        max_delta_rad: The env's largest joint increment per step [rad] (action 1 moves a joint this far).
+        lower, upper: Joint limits [rad], shape (nq,).
+        n_obstacles: Obstacles in the observation (its gradient values follow the ``d_obs`` values).
+        reach_m: A pair farther than ``clearance_m + reach_m`` gets no row.
+        robot: Name of the robot (:meth:`RobotModel.from_name`) whose table and self pairs get rows; ``""``:
+            the obstacles' rows alone.
+    """
+
+    clearance_m: float
+    max_delta_rad: float
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+    n_obstacles: int
+    reach_m: float = 0.2
+    robot: str = ""
+
+    def rows(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The rows ``g x <= h`` that observation ``obs`` gives: shapes (m, nq) and (m,); the obstacles' first
+        (at most ``n_obstacles``), then the table and self pairs'."""
+        n, nq = self.n_obstacles, len(self.lower)
+        d = obs[_D_OBS_START : _D_OBS_START + n]
+        grad = obs[_D_OBS_START + n : _D_OBS_START + n + n * nq].reshape(n, nq)
+        near = d < self.clearance_m + self.reach_m
+        g, h = -grad[near], d[near] - self.clearance_m
+        if not self.robot:
+            return g, h
+        g_structure, h_structure = _structure_projection(self.robot, self.clearance_m, self.reach_m).rows(obs[:nq])
+        return np.vstack([g, g_structure]), np.concatenate([h, h_structure])
+
+    def increment(self, obs: np.ndarray, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        """The projected increment for a requested increment ``dq`` (within the step bound and the joint
+        limits) at joint positions ``q``; ``dq`` itself when it keeps the rows."""
+        g, h = self.rows(obs)
+        lower, upper = np.asarray(self.lower), np.asarray(self.upper)
+        lb = np.minimum(dq, np.maximum(lower - q, -self.max_delta_rad))
+        ub = np.maximum(dq, np.minimum(upper - q, self.max_delta_rad))
+        return StepProjection.project(dq, g, h, lb, ub)
+
+    def apply(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """The action (in units of ``max_delta_rad``) after the layer, for a delta action and its observation."""
+        nq = len(self.lower)
+        q = obs[:nq]
+        dq = np.minimum(np.maximum(q + self.max_delta_rad * action, self.lower), self.upper) - q
+        safe = self.increment(obs, q, dq)
+        return action if safe is dq else safe / self.max_delta_rad
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready fields (a policy's ``config.json`` stores them under ``clearance_layer``)."""
+        return {**asdict(self), "lower": list(self.lower), "upper": list(self.upper)}
+
+    @classmethod
+    def from_dict(cls, fields: dict[str, Any]) -> ClearanceLayer:
+        """The layer that :meth:`to_dict` wrote."""
+        return cls(
+            clearance_m=float(fields["clearance_m"]),
+            max_delta_rad=float(fields["max_delta_rad"]),
+            lower=tuple(float(v) for v in fields["lower"]),
+            upper=tuple(float(v) for v in fields["upper"]),
+            n_obstacles=int(fields["n_obstacles"]),
+            reach_m=float(fields.get("reach_m", 0.2)),
+            robot=str(fields.get("robot", "")),
+        )
+
+
+@functools.cache
+def _structure_projection(robot: str, clearance_m: float, reach_m: float) -> StepProjection:
+    """The table and self pairs' projection of robot ``robot``: one per process (its model's data is scratch)."""
+    model = RobotModel.from_name(robot)
+    return StepProjection(model, CollisionModel(model), clearance_m, reach_m)

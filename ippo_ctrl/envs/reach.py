@@ -66,7 +66,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ippo_ctrl import _validate
-from ippo_ctrl.envs.projection import StepProjection
+from ippo_ctrl.envs.projection import ClearanceLayer, StepProjection
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError
 from ippo_ctrl.features import (
     ERROR_INDEX,
@@ -84,6 +84,7 @@ from ippo_ctrl.shapes import Sphere
 
 MODES = ("physics", "kinematic")
 ACTION_MODES = ("delta", "absolute")
+PROJECTION_ROWS = ("pairs", "observation")
 RESET_OPTIONS = ("q", "target", "obstacles")
 #: Settings that only shape training and are reset to their defaults for evaluation.
 TRAINING_ONLY: dict[str, Any] = {"start_noise_rad": 0.0, "replay_collisions": 0.0, "projection_m": 0.0}
@@ -132,6 +133,13 @@ class ReachConfig:
             says the step was changed. A training device, turned off for evaluation (:data:`TRAINING_ONLY`).
         projection_penalty: Subtracted from the reward per ``max_delta_rad`` of change the projection made
             (the Euclidean norm of the joint increment's change, divided by ``max_delta_rad``).
+        projection_rows: Which rows the projection keeps: ``"pairs"`` (every pair in reach, from the
+            collision model) or ``"observation"`` (one row per obstacle from the observation's distance
+            gradients, and the table and self pairs' rows at its joint positions:
+            :class:`ippo_ctrl.envs.projection.ClearanceLayer`, which needs
+            ``obstacle_features="gradient"`` and delta actions). With ``"observation"`` a policy trained here
+            is exported with the layer (``clearance_layer`` in its ``config.json``) and applies it itself,
+            so evaluation, which turns the env's projection off, scores the policy that was trained.
     """
 
     n_obstacles: int = 0
@@ -153,6 +161,7 @@ class ReachConfig:
     replay_collisions: float = 0.0
     projection_m: float = 0.0
     projection_penalty: float = 0.0
+    projection_rows: str = "pairs"
 
     def __post_init__(self) -> None:
         _validate.known_name(self.mode, MODES, "mode")
@@ -175,6 +184,15 @@ class ReachConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0.0):
                 raise ConfigurationError(f"ReachConfig.{name} must be a finite number >= 0. Got: {value!r}")
+        _validate.known_name(self.projection_rows, PROJECTION_ROWS, "projection_rows")
+        if self.projection_rows == "observation" and (
+            self.obstacle_features != "gradient" or self.action_mode != "delta" or not self.n_obstacles
+        ):
+            raise ConfigurationError(
+                "ReachConfig.projection_rows='observation' needs obstacles, obstacle_features='gradient' and "
+                f"action_mode='delta'. Got: {self.n_obstacles} obstacles, {self.obstacle_features!r}, "
+                f"{self.action_mode!r}"
+            )
         if not (isinstance(self.start_noise_rad, int | float) and 0.0 <= self.start_noise_rad <= math.pi):
             raise ConfigurationError(f"ReachConfig.start_noise_rad must be in [0, pi]. Got: {self.start_noise_rad!r}")
         if not isinstance(self.reward, RewardConfig):
@@ -269,7 +287,7 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         action_mode: ``"delta"`` or ``"absolute"``.
         max_delta_rad, a_max_rad, dt_s, substeps, solver_iterations, episode_steps, success_threshold_m,
         terminate_on_collision, start_noise_rad, robot, shield, obstacle_features, replay_collisions,
-            projection_m, projection_penalty: See :class:`ReachConfig`.
+            projection_m, projection_penalty, projection_rows: See :class:`ReachConfig`.
         reward: ``"paper"``, ``"authors"``, a :class:`ippo_ctrl.reward.RewardConfig` or a mapping of its fields.
         render_size: Image size (width, height) [pixels] for ``"rgb_array"``.
     """
@@ -299,6 +317,7 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         replay_collisions: float = 0.0,
         projection_m: float = 0.0,
         projection_penalty: float = 0.0,
+        projection_rows: str = "pairs",
         render_size: tuple[int, int] = (480, 360),
     ) -> None:
         if render_mode is not None:
@@ -325,6 +344,7 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
                 replay_collisions=replay_collisions,
                 projection_m=projection_m,
                 projection_penalty=projection_penalty,
+                projection_rows=projection_rows,
             )
         )
         if len(render_size) != 2 or min(render_size) < 1:
@@ -351,6 +371,19 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         # The reward's table and self clearance term, and the shield, need those pairs alone (no obstacles).
         self._structure = _shared_structure(cfg.robot) if cfg.reward.w_clearance or cfg.shield else None
         self._projection = StepProjection(self.robot, self._collision, cfg.projection_m) if cfg.projection_m else None
+        #: The layer a policy trained here applies itself (``projection_rows="observation"``), else None.
+        self.clearance_layer = (
+            ClearanceLayer(
+                cfg.projection_m,
+                cfg.max_delta_rad,
+                tuple(self._lower),
+                tuple(self._upper),
+                cfg.n_obstacles,
+                robot=cfg.robot,
+            )
+            if cfg.projection_m and cfg.projection_rows == "observation"
+            else None
+        )
 
         bound = 1.0 if cfg.action_mode == "delta" else cfg.a_max_rad
         self.action_space = spaces.Box(-bound, bound, shape=(nq,), dtype=np.float32)
@@ -613,7 +646,10 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         lb = np.minimum(dq, np.maximum(self._lower - q, -bound))
         ub = np.maximum(dq, np.minimum(self._upper - q, bound))
         assert self._projection is not None
-        safe = self._projection(q, dq, lb, ub)
+        if self.clearance_layer is not None:
+            safe = self.clearance_layer.increment(self._obs64, q, dq)
+        else:
+            safe = self._projection(q, dq, lb, ub)
         if safe is dq:
             return q_target, False, 0.0
         change = float(np.linalg.norm(safe - dq))

@@ -48,5 +48,8 @@ def export_policy(trainer: Trainer, folder: Path) -> Path:
         "steps": trainer.global_step,
         "train_config": cfg.to_dict(),
     }
+    layer = trainer.clearance_layer
+    if layer is not None:  # the env applied it to every training step: the policy applies it from now on
+        meta["clearance_layer"] = layer.to_dict()
     (folder / "config.json").write_text(json.dumps(meta, indent=2) + "\n")
     return folder

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -17,11 +17,16 @@ from ippo_ctrl import _validate
 from ippo_ctrl._resources import data_dir
 from ippo_ctrl.exceptions import DataFileError, UnknownNameError
 
+if TYPE_CHECKING:
+    from ippo_ctrl.envs.projection import ClearanceLayer
+
 FORMAT_VERSION = 1
 
 
 class Policy:
-    """A trained actor: ``act(obs)`` returns the mean action ``a_max tanh(f(normalise(obs)))``.
+    """A trained actor: ``act(obs)`` returns the mean action ``a_max tanh(f(normalise(obs)))``, passed through
+    its :class:`~ippo_ctrl.envs.projection.ClearanceLayer` when it was trained with one (``clearance_layer``
+    in ``config.json``).
 
     Args:
         weights: ``w0, b0, ..., obs_mean, obs_var, log_std`` as in ``weights.npz``.
@@ -44,6 +49,7 @@ class Policy:
         except (KeyError, TypeError, ValueError) as exc:
             raise DataFileError(f"policy files are incomplete or malformed: {exc!r}") from exc
         self._clip = 1e12 if clip is None else float(clip)  # "no clip": bounds far beyond any observation
+        self.clearance_layer = _clearance_layer(meta.get("clearance_layer"))
         self.meta = meta
         self.env_id: str = meta.get("env_id", "")
         self.env_kwargs: dict[str, Any] = dict(meta.get("env_kwargs", {}))
@@ -133,7 +139,8 @@ class Policy:
         return str(self.env_kwargs.get("action_mode", "delta"))
 
     def act(self, obs: object) -> np.ndarray:
-        """The deterministic action for one observation of shape (observation_size,); shape (action_size,)."""
+        """The deterministic action for one observation of shape (observation_size,); shape (action_size,).
+        A policy with a clearance layer returns the network's action after the layer (see the class doc)."""
         x = _validate.vector(obs, self.observation_size, "observation")
         h = np.minimum(np.maximum(x, self._lo), self._hi).astype(np.float32)
         last = len(self._fw) - 1
@@ -143,7 +150,8 @@ class Policy:
             np.tanh(h, out=h)
             if i == last:
                 h *= self.action_max
-        return h.astype(np.float64)
+        action = h.astype(np.float64)
+        return action if self.clearance_layer is None else self.clearance_layer.apply(x, action)
 
     def act_reference(self, obs: object) -> np.ndarray:
         """:meth:`act` computed the plain way (float64, explicit normalisation); for tests."""
@@ -153,4 +161,25 @@ class Policy:
         for i, (w, b) in enumerate(zip(self._w, self._b, strict=True)):
             h = w @ h + b
             h = np.tanh(h) if i < last else self.action_max * np.tanh(h)
-        return h
+        return h if self.clearance_layer is None else self.clearance_layer.apply(x, h)
+
+    def act_network(self, obs: object) -> np.ndarray:
+        """:meth:`act` without the clearance layer (the network's own action; :meth:`act` itself for a policy
+        without one)."""
+        layer, self.clearance_layer = self.clearance_layer, None
+        try:
+            return self.act(obs)
+        finally:
+            self.clearance_layer = layer
+
+
+def _clearance_layer(fields: dict[str, Any] | None) -> ClearanceLayer | None:
+    """The policy's clearance layer from its ``config.json`` entry, or None when it has none."""
+    if fields is None:
+        return None
+    from ippo_ctrl.envs.projection import ClearanceLayer  # only such a policy needs the QP solver
+
+    try:
+        return ClearanceLayer.from_dict(fields)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DataFileError(f"the policy's clearance_layer is malformed: {exc!r}") from exc

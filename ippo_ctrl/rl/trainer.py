@@ -37,7 +37,7 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -50,6 +50,10 @@ from ippo_ctrl.rl.export import export_policy
 from ippo_ctrl.rl.gae import gae
 from ippo_ctrl.rl.networks import Actor, Critic
 from ippo_ctrl.rl.normalization import ObservationNormalizer, RewardScaler
+
+if TYPE_CHECKING:
+    from ippo_ctrl.envs.projection import ClearanceLayer
+    from ippo_ctrl.envs.vector import BatchedVectorEnv
 
 CHECKPOINT = "checkpoint.pt"
 #: Folder of the deployable policy at every checkpoint, ``<out>/snapshots/<env steps, 10 digits>/``.
@@ -67,6 +71,16 @@ class TrainResult:
     final_success_rate: float
     final_mean_error_m: float
     out_dir: Path
+
+
+def _clearance_layer(envs: BatchedVectorEnv) -> ClearanceLayer | None:
+    """The envs' clearance layer (a reaching env's ``clearance_layer``), or None for an env without one."""
+    from ippo_ctrl.envs.vector import WorkerError
+
+    try:
+        return envs.get_attr("clearance_layer")[0]
+    except (AttributeError, WorkerError):  # not one of the reaching envs
+        return None
 
 
 def _reset_seeds(seed: int, checkpoint_index: int, num_envs: int) -> list[int]:
@@ -98,6 +112,8 @@ class Trainer:
         self.envs = make_vector_env(config.env_id, config.num_envs, config.num_workers, **config.env_kwargs)
         obs_size = int(np.prod(self.envs.single_observation_space.shape))
         act_size = int(np.prod(self.envs.single_action_space.shape))
+        #: The envs' clearance layer (``projection_rows="observation"``), exported with the policy; else None.
+        self.clearance_layer = _clearance_layer(self.envs)
         self.observation_size, self.action_size = obs_size, act_size
         self.action_low = np.asarray(self.envs.single_action_space.low, dtype=np.float64)
         self.action_high = np.asarray(self.envs.single_action_space.high, dtype=np.float64)
