@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ippo_ctrl.envs import UR5eReachObstacles
+from ippo_ctrl.envs import UR5eReachEnv, UR5eReachObstacles
 from ippo_ctrl.envs.projection import ClearanceLayer, StepProjection
 from ippo_ctrl.exceptions import ConfigurationError, DataFileError, UnknownNameError
 from ippo_ctrl.features import observation_size
@@ -146,3 +146,23 @@ def test_observation_rows_need_gradient_features_and_delta_actions(kwargs: dict[
 def test_unknown_projection_rows_are_refused() -> None:
     with pytest.raises(UnknownNameError, match="projection_rows"):
         UR5eReachObstacles(mode="kinematic", projection_rows="nearest")
+
+
+def test_without_obstacles_the_layer_keeps_the_table_and_self_rows() -> None:
+    env = UR5eReachEnv(mode="kinematic", projection_m=0.01, projection_rows="observation")
+    layer = env.clearance_layer
+    assert layer is not None and layer.n_obstacles == 0
+    structure = StepProjection(env.robot, CollisionModel(env.robot), 0.01)
+    changed = 0
+    env.reset(seed=4)
+    action = np.array([0.0, 1.0, 1.0, 0.0, 0.0, 0.0])  # shoulder and elbow at full speed: down into the table
+    for _ in range(40):
+        obs = env._obs64.copy()
+        g, h = layer.rows(obs)
+        g_structure, h_structure = structure.rows(obs[:6])
+        assert np.allclose(g, g_structure) and np.allclose(h, h_structure)
+        out = layer.apply(obs, action)
+        changed += out is not action
+        _, _, _, _, info = env.step(out)
+        assert not info["collision"]
+    assert changed > 0

@@ -136,9 +136,9 @@ class ReachConfig:
         projection_rows: Which rows the projection keeps: ``"pairs"`` (every pair in reach, from the
             collision model) or ``"observation"`` (one row per obstacle from the observation's distance
             gradients, and the table and self pairs' rows at its joint positions:
-            :class:`ippo_ctrl.envs.projection.ClearanceLayer`, which needs
-            ``obstacle_features="gradient"`` and delta actions). With ``"observation"`` a policy trained here
-            is exported with the layer (``clearance_layer`` in its ``config.json``) and applies it itself,
+            :class:`ippo_ctrl.envs.projection.ClearanceLayer`, which needs delta actions and, with obstacles,
+            ``obstacle_features="gradient"``). With ``"observation"`` a policy trained here is exported with
+            the layer (``clearance_layer`` in its ``config.json``) and applies it itself,
             so evaluation, which turns the env's projection off, scores the policy that was trained.
     """
 
@@ -186,11 +186,11 @@ class ReachConfig:
                 raise ConfigurationError(f"ReachConfig.{name} must be a finite number >= 0. Got: {value!r}")
         _validate.known_name(self.projection_rows, PROJECTION_ROWS, "projection_rows")
         if self.projection_rows == "observation" and (
-            self.obstacle_features != "gradient" or self.action_mode != "delta" or not self.n_obstacles
+            (self.n_obstacles and self.obstacle_features != "gradient") or self.action_mode != "delta"
         ):
             raise ConfigurationError(
-                "ReachConfig.projection_rows='observation' needs obstacles, obstacle_features='gradient' and "
-                f"action_mode='delta'. Got: {self.n_obstacles} obstacles, {self.obstacle_features!r}, "
+                "ReachConfig.projection_rows='observation' needs action_mode='delta' and, with obstacles, "
+                f"obstacle_features='gradient'. Got: {self.n_obstacles} obstacles, {self.obstacle_features!r}, "
                 f"{self.action_mode!r}"
             )
         if not (isinstance(self.start_noise_rad, int | float) and 0.0 <= self.start_noise_rad <= math.pi):
@@ -376,8 +376,8 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
             ClearanceLayer(
                 cfg.projection_m,
                 cfg.max_delta_rad,
-                tuple(self._lower),
-                tuple(self._upper),
+                tuple(self._lower.tolist()),
+                tuple(self._upper.tolist()),
                 cfg.n_obstacles,
                 robot=cfg.robot,
             )
