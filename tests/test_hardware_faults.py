@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from ippo_ctrl.controller import Controller, JointCommand
+from ippo_ctrl.controller import Controller, JointCommand, RobotState
 from ippo_ctrl.hardware import (
     BackendError,
     CANBackend,
@@ -219,10 +219,17 @@ def test_emergency_stop_mid_motion_over_rtde(controller: Controller, scene) -> N
     made: dict[str, Any] = {}
     sent: list[JointCommand] = []
 
+    last_read = {"t": -1.0}
+
     class RecordingURBackend(URRTDEBackend):
         def send(self, command: JointCommand) -> None:
             super().send(command)
             sent.append(command)
+
+        def read_state(self) -> RobotState:
+            state = super().read_state()
+            last_read["t"] = state.t
+            return state
 
     def make_rx(host: str, frequency: float) -> Any:
         made["rx"] = rtde_receive.RTDEReceiveInterface(host, frequency)
@@ -232,14 +239,8 @@ def test_emergency_stop_mid_motion_over_rtde(controller: Controller, scene) -> N
         made["control"] = SimControl(sim, made["rx"], controller.dt_s)
         return made["control"]
 
-    last_t = {"t": -1.0}
-
-    def fresh() -> bool:
-        t = float(made["rx"].getTimestamp())
-        if t > last_t["t"]:
-            last_t["t"] = t
-            return True
-        return False
+    def fresh() -> bool:  # a package newer than the one the loop read last (not merely than the last check)
+        return float(made["rx"].getTimestamp()) > last_read["t"]
 
     with URSimProcess(host=free_loopback_host(), rtde_port=30004, dashboard_port=0, q0=tuple(START_Q)) as sim:
         backend = RecordingURBackend(sim.host, receive_factory=make_rx, control_factory=make_control)

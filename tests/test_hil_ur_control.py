@@ -169,11 +169,12 @@ def test_control_interface_uploads_its_script_and_servoj_moves_the_arm(sim: URSi
         wait_for(lambda: arm_at_rest(sim), what="the arm at rest on the held target")
         np.testing.assert_allclose(sim.state()[0], target, atol=1e-9, rtol=0)  # type: ignore[index]
 
-        # servoStop while moving: blocks until the arm is at rest (0.3 rad/s at 4 rad/s^2: 75 ms).
+        # servoStop while moving: blocks until the arm is at rest (0.3 rad/s at 4 rad/s^2: 75 ms; 48 ms seen
+        # once, when the simulated arm had not yet caught up with the ramp; an unblocked call returns in ~1 ms).
         servo_ramp(control, target, 1, 100)
         started = time.monotonic()
         assert control.servoStop(4.0) is True
-        assert 0.05 <= time.monotonic() - started < 2.0
+        assert 0.03 <= time.monotonic() - started < 2.0
         assert arm_at_rest(sim)
         # stopJ likewise (returns None in ur-rtde 1.6).
         servo_ramp(control, np.array(sim.state()[0]), 1, 100)  # type: ignore[index]
@@ -246,7 +247,8 @@ def test_closed_loop_over_rtde_reaches_the_target_around_obstacles(controller: C
         return False
 
     try:
-        result = loop_for(controller, backend).run(duration_s=4.0, until=watch)
+        # 6 s: the scene's reach takes about 2.4 s of cycles, and a loaded machine skips some periods
+        result = loop_for(controller, backend).run(duration_s=6.0, until=watch)
         wait_for(lambda: arm_at_rest(sim), what="the arm at rest after the run")
         q_end = np.array(sim.state()[0])  # type: ignore[index]
         status = sim.program_status()
@@ -256,8 +258,8 @@ def test_closed_loop_over_rtde_reaches_the_target_around_obstacles(controller: C
     delay = sim_delay(sim)
     assert result.outcome == "completed" and result.ok and result.exception is None, (result.reason, delay)
     assert result.stop_sent and result.stop_error == "" and result.health is not None and result.health.stops == 1
-    # 4 s at 500 Hz: every period either ran a cycle or was skipped (a loaded machine skips some)
-    assert result.stats.cycles + result.stats.skipped_periods >= 1990 and result.stats.cycles >= 1000
+    # 6 s at 500 Hz: every period either ran a cycle or was skipped (a loaded machine skips some)
+    assert result.stats.cycles + result.stats.skipped_periods >= 2990 and result.stats.cycles >= 1500
     assert result.stats.statuses.get("limited", 0) > 100
     error = float(np.linalg.norm(controller.robot.tcp_position(q_end) - scene.target))
     assert error < 2e-3, error
