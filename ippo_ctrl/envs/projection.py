@@ -136,7 +136,8 @@ class ClearanceLayer:
 
     def increment(self, obs: np.ndarray, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """The projected increment for a requested increment ``dq`` (within the step bound and the joint
-        limits) at joint positions ``q``; ``dq`` itself when it keeps the rows."""
+        limits) at joint positions ``q``; ``dq`` itself when it keeps the rows, zero (stay put) when no
+        increment keeps them all (an obstacle already inside the clearance that one step cannot leave)."""
         g, h = self.rows(obs)
         lower, upper = np.asarray(self.lower), np.asarray(self.upper)
         lb = np.minimum(dq, np.maximum(lower - q, -self.max_delta_rad))
