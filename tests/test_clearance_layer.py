@@ -119,7 +119,7 @@ def test_a_policy_with_a_layer_applies_it(tmp_path: Path) -> None:
             differed += not np.allclose(action, network)
             env.step(action)
     assert differed > 0
-    assert policy.clearance_layer == layer  # act_network put it back
+    assert policy.clearance_layer == layer  # act_network leaves the layer in place
 
 
 def test_a_malformed_layer_is_refused(tmp_path: Path) -> None:

@@ -89,6 +89,16 @@ class StepProjection:
         return solution.x if solution.x is not None else np.zeros_like(dq)
 
 
+def step_bounds(
+    q: np.ndarray, dq: np.ndarray, lower: np.ndarray, upper: np.ndarray, bound: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds ``lb <= x <= ub`` on a projected increment at joint positions ``q``: the step bound ``bound``
+    [rad] and the joint limits, widened to keep the requested increment ``dq`` (which is within them)."""
+    lb = np.minimum(dq, np.maximum(lower - q, -bound))
+    ub = np.maximum(dq, np.minimum(upper - q, bound))
+    return lb, ub
+
+
 @dataclass(frozen=True)
 class ClearanceLayer:
     """A policy's last layer: its joint increment projected onto clearance rows that its observation gives.
@@ -134,22 +144,24 @@ class ClearanceLayer:
         g_structure, h_structure = _structure_projection(self.robot, self.clearance_m, self.reach_m).rows(obs[:nq])
         return np.vstack([g, g_structure]), np.concatenate([h, h_structure])
 
-    def increment(self, obs: np.ndarray, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
-        """The projected increment for a requested increment ``dq`` (within the step bound and the joint
-        limits) at joint positions ``q``; ``dq`` itself when it keeps the rows, zero (stay put) when no
-        increment keeps them all (an obstacle already inside the clearance that one step cannot leave)."""
+    @functools.cached_property
+    def _limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """``lower`` and ``upper`` as arrays, made once (the fields stay tuples: hashable, JSON-ready)."""
+        return np.array(self.lower), np.array(self.upper)
+
+    def increment(self, obs: np.ndarray, dq: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray:
+        """The projected increment for a requested increment ``dq`` within bounds ``lb <= x <= ub``
+        (:func:`step_bounds`) at observation ``obs``; ``dq`` itself when it keeps the rows, zero (stay put)
+        when no increment keeps them all (an obstacle already inside the clearance that one step cannot leave)."""
         g, h = self.rows(obs)
-        lower, upper = np.asarray(self.lower), np.asarray(self.upper)
-        lb = np.minimum(dq, np.maximum(lower - q, -self.max_delta_rad))
-        ub = np.maximum(dq, np.minimum(upper - q, self.max_delta_rad))
         return StepProjection.project(dq, g, h, lb, ub)
 
     def apply(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
         """The action (in units of ``max_delta_rad``) after the layer, for a delta action and its observation."""
-        nq = len(self.lower)
-        q = obs[:nq]
-        dq = np.minimum(np.maximum(q + self.max_delta_rad * action, self.lower), self.upper) - q
-        safe = self.increment(obs, q, dq)
+        lower, upper = self._limits
+        q = obs[: lower.shape[0]]
+        dq = np.minimum(np.maximum(q + self.max_delta_rad * action, lower), upper) - q
+        safe = self.increment(obs, dq, *step_bounds(q, dq, lower, upper, self.max_delta_rad))
         return action if safe is dq else safe / self.max_delta_rad
 
     def to_dict(self) -> dict[str, Any]:

@@ -66,7 +66,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ippo_ctrl import _validate
-from ippo_ctrl.envs.projection import ClearanceLayer, StepProjection
+from ippo_ctrl.envs.projection import ClearanceLayer, StepProjection, step_bounds
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError
 from ippo_ctrl.features import (
     ERROR_INDEX,
@@ -643,11 +643,10 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         cfg = self.config
         dq = q_target - q
         bound = cfg.max_delta_rad if cfg.action_mode == "delta" else self._step_limit
-        lb = np.minimum(dq, np.maximum(self._lower - q, -bound))
-        ub = np.maximum(dq, np.minimum(self._upper - q, bound))
+        lb, ub = step_bounds(q, dq, self._lower, self._upper, bound)
         assert self._projection is not None
         if self.clearance_layer is not None:
-            safe = self.clearance_layer.increment(self._obs64, q, dq)
+            safe = self.clearance_layer.increment(self._obs64, dq, lb, ub)
         else:
             safe = self._projection(q, dq, lb, ub)
         if safe is dq:

@@ -142,6 +142,16 @@ class Policy:
         """The deterministic action for one observation of shape (observation_size,); shape (action_size,).
         A policy with a clearance layer returns the network's action after the layer (see the class doc)."""
         x = _validate.vector(obs, self.observation_size, "observation")
+        action = self._network(x)
+        return action if self.clearance_layer is None else self.clearance_layer.apply(x, action)
+
+    def act_network(self, obs: object) -> np.ndarray:
+        """:meth:`act` without the clearance layer (the network's own action; :meth:`act` itself for a policy
+        without one)."""
+        return self._network(_validate.vector(obs, self.observation_size, "observation"))
+
+    def _network(self, x: np.ndarray) -> np.ndarray:
+        """The network's mean action for a checked observation ``x`` (float32 inside, float64 out)."""
         h = np.minimum(np.maximum(x, self._lo), self._hi).astype(np.float32)
         last = len(self._fw) - 1
         for i, (w, b) in enumerate(zip(self._fw, self._fb, strict=True)):
@@ -150,8 +160,7 @@ class Policy:
             np.tanh(h, out=h)
             if i == last:
                 h *= self.action_max
-        action = h.astype(np.float64)
-        return action if self.clearance_layer is None else self.clearance_layer.apply(x, action)
+        return h.astype(np.float64)
 
     def act_reference(self, obs: object) -> np.ndarray:
         """:meth:`act` computed the plain way (float64, explicit normalisation); for tests."""
@@ -162,15 +171,6 @@ class Policy:
             h = w @ h + b
             h = np.tanh(h) if i < last else self.action_max * np.tanh(h)
         return h if self.clearance_layer is None else self.clearance_layer.apply(x, h)
-
-    def act_network(self, obs: object) -> np.ndarray:
-        """:meth:`act` without the clearance layer (the network's own action; :meth:`act` itself for a policy
-        without one)."""
-        layer, self.clearance_layer = self.clearance_layer, None
-        try:
-            return self.act(obs)
-        finally:
-            self.clearance_layer = layer
 
 
 def _clearance_layer(fields: dict[str, Any] | None) -> ClearanceLayer | None:
