@@ -3,7 +3,7 @@
 Both learners use one torch thread and two env processes on this 2-core machine (ours: ``num_workers=2``;
 SB3: ``SubprocVecEnv`` with two envs, its standard way to use both cores), the paper's network (two tanh
 layers of 256), PPO's clip 0.2, gamma 0.99, GAE 0.95, 10 epochs and a 4096-step batch, on the env settings of
-the shipped ``ur5e_reach`` policy (``ENV_KWARGS``). After training, both
+the shipped ``ur5e_reach`` policy's first training run (``ENV_KWARGS``). After training, both
 deterministic policies are scored with the paper's protocol (``ippo_ctrl.rl.evaluate``) on the same seeded
 episodes. Writes ``benchmarks/results/train.json``.
 
@@ -31,7 +31,7 @@ from ippo_ctrl.rl.policy import Policy
 from ippo_ctrl.rl.trainer import Trainer
 
 RESULTS = Path(__file__).resolve().parent / "results"
-#: The env settings and trainer overrides of the shipped ``ur5e_reach`` policy (see its model card); SB3 gets
+#: The env settings and trainer overrides of the shipped ``ur5e_reach`` policy's first run (see its card), SB3 gets
 #: the same env, so both learn the same task.
 ENV_KWARGS: dict[str, Any] = {
     "reward": {"w_clearance": 1.0, "tau_e": 1e-6},

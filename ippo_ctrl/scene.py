@@ -20,6 +20,7 @@ Every sampler takes a ``numpy.random.Generator``; the same seed gives the same s
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,26 +47,31 @@ def _annulus_radius(rng: np.random.Generator, r_min: float, r_max: float) -> flo
 
 @dataclass(frozen=True)
 class Workspace:
-    """Target region: ``r_min <= |p| <= r_max``, ``y <= 0``, ``z >= z_min`` [m] (see the module docstring).
+    """Target region: ``r_min <= |p| <= r_max``, ``y <= 0``, ``z_min <= z <= z_max`` [m] (see the module
+    docstring).
 
-    Defaults are the paper's radii and the authors' 5 cm above the table.
+    Defaults are the paper's radii and the authors' 5 cm above the table, with no upper bound on the height.
     """
 
     r_min: float = 0.40
     r_max: float = 0.95
     z_min: float = 0.05
+    z_max: float = math.inf
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.r_min < self.r_max:
             raise ConfigurationError(f"Workspace needs 0 <= r_min < r_max. Got: r_min={self.r_min}, r_max={self.r_max}")
-        if not 0.0 <= self.z_min < self.r_max:
-            raise ConfigurationError(f"Workspace needs 0 <= z_min < r_max. Got: z_min={self.z_min}")
+        if not 0.0 <= self.z_min < min(self.r_max, self.z_max):
+            raise ConfigurationError(
+                f"Workspace needs 0 <= z_min < min(r_max, z_max). Got: z_min={self.z_min}, z_max={self.z_max}"
+            )
 
     def contains(self, point: np.ndarray, tol: float = 1e-9) -> bool:
         """Whether ``point`` [m] lies in the region (boundaries included, widened by ``tol``)."""
         p = _validate.vector(point, 3, "point")
         r = float(np.linalg.norm(p))
-        return self.r_min - tol <= r <= self.r_max + tol and p[1] <= tol and p[2] >= self.z_min - tol
+        inside = self.r_min - tol <= r <= self.r_max + tol and p[1] <= tol
+        return inside and self.z_min - tol <= p[2] <= self.z_max + tol
 
     def sample(self, rng: np.random.Generator) -> np.ndarray:
         """A target uniform in volume over the region [m], shape (3,)."""
@@ -73,7 +79,7 @@ class Workspace:
             u = _uniform_direction(rng)
             u[1], u[2] = -abs(u[1]), abs(u[2])  # fold the sphere onto the quarter: uniformity is kept
             p = _annulus_radius(rng, self.r_min, self.r_max) * u
-            if p[2] >= self.z_min:
+            if self.z_min <= p[2] <= self.z_max:
                 return p
 
 

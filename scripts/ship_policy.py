@@ -9,6 +9,10 @@ steps, wall time and machine from the run's ``train_result.json``.
 A student of ``experiments/distill_projection.py`` ships the same way: RUN is then a folder whose
 ``snapshots/<round>/`` hold the students (each with its ``distill_result.json``), and the card records both
 the teacher's training run (found through ``distill_result.json``) and the distillation.
+
+A run that fine-tuned an earlier policy (``--set init_policy=FOLDER``) keeps that policy's records (model card,
+training and distillation records, learning curve) in ``policies/NAME/init/``; ``--init-source`` says in the
+card where the folder came from (e.g. "policies/ur5e_reach as committed in 2411332").
 """
 
 from __future__ import annotations
@@ -21,6 +25,8 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+#: The records of a fine-tuned policy's starting point that its folder keeps in ``init/``.
+INIT_RECORDS = ("MODEL_CARD.md", "train_result.json", "distill_result.json", "selection.json", "metrics.csv")
 
 
 def _table(result: dict) -> str:
@@ -78,6 +84,7 @@ def main() -> None:
         default=None,
         help="ship the run's snapshots/<STEPS>/ instead of its final policy/ (say in --notes how it was chosen)",
     )
+    parser.add_argument("--init-source", default="", help="where a fine-tuned run's init_policy folder came from")
     args = parser.parse_args()
 
     source = args.run / "snapshots" / args.snapshot if args.snapshot else args.run / "policy"
@@ -91,10 +98,13 @@ def main() -> None:
         kept["distill_result.json"] = distill_file.read_bytes()
         teacher_config = json.loads((Path(distill["teacher"]) / "config.json").read_text())
     record = json.loads(kept["train_result.json"])
+    init = Path(record["config"].get("init_policy") or "")
+    if init.parts:
+        kept |= {f"init/{name}": (init / name).read_bytes() for name in INIT_RECORDS if (init / name).is_file()}
     dest = REPO / "policies" / args.name
     if dest.exists():
         shutil.rmtree(dest)
-    dest.mkdir(parents=True)
+    (dest / "init" if init.parts else dest).mkdir(parents=True)
     for name, content in kept.items():
         (dest / name).write_bytes(content)
 
@@ -116,6 +126,8 @@ def main() -> None:
             "trained by this repository's trainer (the teacher) and distilled through the env's step projection "
             "by `experiments/distill_projection.py` (see Distillation)"
         )
+    elif init.parts:
+        made = "fine-tuned by this repository's trainer from an earlier policy (see Fine-tuning run)"
     else:
         made = "trained by this repository's trainer"
     lines = [
@@ -124,7 +136,7 @@ def main() -> None:
         f"IPPO policy for `{cfg['env_id']}` (env settings `{json.dumps(cfg['env_kwargs'])}`), {made}. Every "
         "figure below comes from evaluating the files in this folder.",
         "",
-        "## Training run" + (" of the teacher" if distill else ""),
+        "## " + ("Fine-tuning run" if init.parts else "Training run") + (" of the teacher" if distill else ""),
         "",
         f"- command: `{record['command']}`",
         f"- algorithm: `{cfg['algo']}` (AEP {cfg['aep']}, likelihood `{cfg['aep_likelihood']}`, policy feedback "
@@ -138,6 +150,13 @@ def main() -> None:
         f"(linear decay {cfg['anneal_lr']}); entropy {cfg['ent_coef']}; initial log-std {cfg['log_std_init']}",
         "- full config: `train_result.json`; learning curve: `metrics.csv`",
     ]
+    if init.parts:
+        source_text = f" ({args.init_source})" if args.init_source else ""
+        lines.append(
+            f"- started from: `{init}`{source_text}, whose model card and records are in `init/`: its actor "
+            f"weights and observation statistics (kept fixed), a fresh critic that learned alone for the first "
+            f"{cfg['critic_warmup_steps']:,} steps"
+        )
     if distill:
         lines += _distillation(distill, teacher_config, record, args)
     elif args.snapshot:

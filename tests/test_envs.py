@@ -176,6 +176,29 @@ def test_replay_collisions_brings_a_collision_scene_back_once() -> None:
     env.close()
 
 
+def test_focus_targets_draws_that_share_of_the_targets_from_the_far_low_shell() -> None:
+    from ippo_ctrl.envs.reach import FOCUS_WORKSPACE
+
+    def targets(**kwargs: object) -> np.ndarray:
+        env = UR5eReachEnv(mode="kinematic", **kwargs)  # type: ignore[arg-type]
+        drawn = []
+        for seed in range(200):
+            env.reset(seed=seed)
+            drawn.append(env.target)
+        env.close()
+        return np.array(drawn)
+
+    every = targets(focus_targets=1.0)
+    assert all(FOCUS_WORKSPACE.contains(t) for t in every)
+    uniform = targets()
+    share = np.mean([FOCUS_WORKSPACE.contains(t) for t in uniform])
+    assert share < 0.1  # the uniform draw rarely gives them (about 5 % of its targets)
+    half = targets(focus_targets=0.5)
+    assert 0.4 < np.mean([FOCUS_WORKSPACE.contains(t) for t in half]) < 0.65
+    with pytest.raises(ConfigurationError, match=r"focus_targets must be in \[0, 1\]"):
+        UR5eReachEnv(mode="kinematic", focus_targets=1.5)
+
+
 def test_evaluation_turns_training_only_settings_off() -> None:
     from ippo_ctrl.rl.evaluate import EvalConfig, eval_env_kwargs
 
@@ -189,6 +212,7 @@ def test_evaluation_turns_training_only_settings_off() -> None:
                 "start_noise_rad": 0.3,
                 "projection_m": 0.03,
                 "projection_penalty": 10.0,
+                "focus_targets": 0.5,
             }
 
     assert eval_env_kwargs(_Trained(), EvalConfig()) == {  # type: ignore[arg-type]
@@ -197,6 +221,7 @@ def test_evaluation_turns_training_only_settings_off() -> None:
         "start_noise_rad": 0.0,
         "projection_m": 0.0,
         "projection_penalty": 10.0,
+        "focus_targets": 0.0,
     }
     asked = EvalConfig(env_kwargs={"start_noise_rad": 0.1})
     assert eval_env_kwargs(_Trained(), asked)["start_noise_rad"] == 0.1  # type: ignore[arg-type]

@@ -230,3 +230,37 @@ def test_a_policy_trained_with_the_clearance_layer_is_exported_with_it(tmp_path:
     plain = small_config(env_id="ippo_ctrl/UR5eReachObstacles-v0", env_kwargs=PROJECTED, total_steps=512)
     Trainer(plain, tmp_path / "plain").train(progress=False)
     assert Policy.load(tmp_path / "plain" / "policy").clearance_layer is None  # the pair rows stay in training
+
+
+def test_a_run_fine_tunes_a_policy_from_its_weights_and_statistics(tmp_path: Path) -> None:
+    Trainer(small_config(total_steps=2048), tmp_path / "base").train(progress=False)
+    base = Policy.load(tmp_path / "base" / "policy").weights()
+
+    # the critic alone learns during the warm-up: the actor and the statistics leave as they came
+    warm = small_config(total_steps=2048, init_policy=str(tmp_path / "base" / "policy"), critic_warmup_steps=2048)
+    Trainer(warm, tmp_path / "warm").train(progress=False)
+    kept = Policy.load(tmp_path / "warm" / "policy").weights()
+    for name in base:
+        if name != "log_std":  # log_std_init sets the fine-tuning's exploration
+            np.testing.assert_array_equal(kept[name], base[name], err_msg=name)
+
+    # afterwards the actor learns from where the policy was, with the policy's statistics
+    tuned = Policy.load(_fine_tune(tmp_path, critic_warmup_steps=1024)).weights()
+    np.testing.assert_array_equal(tuned["obs_mean"], base["obs_mean"])
+    np.testing.assert_array_equal(tuned["obs_var"], base["obs_var"])
+    change = max(float(np.max(np.abs(tuned[f"w{i}"] - base[f"w{i}"]))) for i in range(3))
+    assert 0.0 < change < 0.05, change  # a few small steps from the base, not a fresh network
+
+
+def _fine_tune(tmp_path: Path, **overrides: object) -> Path:
+    cfg = small_config(total_steps=4096, init_policy=str(tmp_path / "base" / "policy"), **overrides)
+    Trainer(cfg, tmp_path / "tuned").train(progress=False)
+    return tmp_path / "tuned" / "policy"
+
+
+def test_fine_tuning_refuses_a_policy_of_another_shape(tmp_path: Path) -> None:
+    Policy.random(observation_size=16, hidden=(32, 32)).save(tmp_path / "small")
+    with pytest.raises(ConfigurationError, match=r"init_policy .*layers .* do not match"):
+        Trainer(small_config(init_policy=str(tmp_path / "small")), tmp_path / "run")
+    with pytest.raises(ConfigurationError, match="critic_warmup_steps must be >= 0"):
+        small_config(critic_warmup_steps=-1)

@@ -85,9 +85,20 @@ def test_obstacle_free_scene_and_custom_regions() -> None:
     assert all(sampler.start_clearance(o.center, q_other) >= 0.02 for o in scene.obstacles)
 
 
+def test_a_workspace_with_a_ceiling_draws_below_it() -> None:
+    low = Workspace(r_min=0.8, z_max=0.15)
+    rng = np.random.default_rng(0)
+    points = np.array([low.sample(rng) for _ in range(200)])
+    assert points[:, 2].max() <= 0.15 and np.linalg.norm(points, axis=1).min() >= 0.8
+    assert all(low.contains(p) for p in points)
+    assert not low.contains(np.array([0.0, -0.85, 0.3])) and Workspace().contains(np.array([0.0, -0.85, 0.3]))
+
+
 def test_bad_regions_raise() -> None:
     with pytest.raises(ConfigurationError, match="r_min < r_max"):
         Workspace(r_min=0.9, r_max=0.5)
+    with pytest.raises(ConfigurationError, match="z_min < min"):
+        Workspace(z_min=0.2, z_max=0.1)
     with pytest.raises(ConfigurationError, match="radius must be > 0"):
         ObstacleRegion(radius=0.0)
     with pytest.raises(ConfigurationError, match="n_obstacles must be >= 0"):

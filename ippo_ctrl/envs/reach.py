@@ -79,7 +79,7 @@ from ippo_ctrl.features import (
 from ippo_ctrl.reward import RewardConfig, reach_reward, reach_rewards, reward_config
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import RobotModel
-from ippo_ctrl.scene import START_Q, SceneSampler
+from ippo_ctrl.scene import START_Q, SceneSampler, Workspace
 from ippo_ctrl.shapes import Sphere
 
 MODES = ("physics", "kinematic")
@@ -87,7 +87,15 @@ ACTION_MODES = ("delta", "absolute")
 PROJECTION_ROWS = ("pairs", "observation")
 RESET_OPTIONS = ("q", "target", "obstacles")
 #: Settings that only shape training and are reset to their defaults for evaluation.
-TRAINING_ONLY: dict[str, Any] = {"start_noise_rad": 0.0, "replay_collisions": 0.0, "projection_m": 0.0}
+TRAINING_ONLY: dict[str, Any] = {
+    "start_noise_rad": 0.0,
+    "replay_collisions": 0.0,
+    "projection_m": 0.0,
+    "focus_targets": 0.0,
+}
+#: Where ``focus_targets`` draws targets: the far, low shell of the workspace, where the arm reaches out
+#: across the table (0.80-0.95 m from the base, 5-15 cm above the table).
+FOCUS_WORKSPACE = Workspace(r_min=0.80, r_max=0.95, z_min=0.05, z_max=0.15)
 #: How many collision scenes ``replay_collisions`` keeps.
 REPLAY_SCENES = 64
 _D_OBS_START = observation_size(0)  # the observation's d_obs values start here
@@ -140,6 +148,10 @@ class ReachConfig:
             ``obstacle_features="gradient"``). With ``"observation"`` a policy trained here is exported with
             the layer (``clearance_layer`` in its ``config.json``) and applies it itself,
             so evaluation, which turns the env's projection off, scores the policy that was trained.
+        focus_targets: Probability that a reset without options draws its scene's target from
+            :data:`FOCUS_WORKSPACE` (the far, low shell where reaching across the table is hardest) instead of
+            the whole workspace. A training device for the scenes the uniform draw rarely gives; evaluation
+            turns it off (:data:`TRAINING_ONLY`). 0 by default.
     """
 
     n_obstacles: int = 0
@@ -162,6 +174,7 @@ class ReachConfig:
     projection_m: float = 0.0
     projection_penalty: float = 0.0
     projection_rows: str = "pairs"
+    focus_targets: float = 0.0
 
     def __post_init__(self) -> None:
         _validate.known_name(self.mode, MODES, "mode")
@@ -176,10 +189,10 @@ class ReachConfig:
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
                 raise ConfigurationError(f"ReachConfig.{name} must be a finite number > 0. Got: {value!r}")
-        if not (isinstance(self.replay_collisions, int | float) and 0.0 <= self.replay_collisions <= 1.0):
-            raise ConfigurationError(
-                f"ReachConfig.replay_collisions must be in [0, 1]. Got: {self.replay_collisions!r}"
-            )
+        for name in ("replay_collisions", "focus_targets"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and 0.0 <= value <= 1.0):
+                raise ConfigurationError(f"ReachConfig.{name} must be in [0, 1]. Got: {value!r}")
         for name in ("projection_m", "projection_penalty"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0.0):
@@ -287,7 +300,7 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         action_mode: ``"delta"`` or ``"absolute"``.
         max_delta_rad, a_max_rad, dt_s, substeps, solver_iterations, episode_steps, success_threshold_m,
         terminate_on_collision, start_noise_rad, robot, shield, obstacle_features, replay_collisions,
-            projection_m, projection_penalty, projection_rows: See :class:`ReachConfig`.
+            projection_m, projection_penalty, projection_rows, focus_targets: See :class:`ReachConfig`.
         reward: ``"paper"``, ``"authors"``, a :class:`ippo_ctrl.reward.RewardConfig` or a mapping of its fields.
         render_size: Image size (width, height) [pixels] for ``"rgb_array"``.
     """
@@ -318,6 +331,7 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         projection_m: float = 0.0,
         projection_penalty: float = 0.0,
         projection_rows: str = "pairs",
+        focus_targets: float = 0.0,
         render_size: tuple[int, int] = (480, 360),
     ) -> None:
         if render_mode is not None:
@@ -345,6 +359,7 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
                 projection_m=projection_m,
                 projection_penalty=projection_penalty,
                 projection_rows=projection_rows,
+                focus_targets=focus_targets,
             )
         )
         if len(render_size) != 2 or min(render_size) < 1:
@@ -363,6 +378,11 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
                 f"Got: {cfg.max_delta_rad}"
             )
         self._sampler = SceneSampler(self.robot, n_obstacles=cfg.n_obstacles, q_start=START_Q)
+        self._focus_sampler = (
+            SceneSampler(self.robot, n_obstacles=cfg.n_obstacles, workspace=FOCUS_WORKSPACE, q_start=START_Q)
+            if cfg.focus_targets
+            else None
+        )
         # Until the first reset, the obstacles wait far from the robot.
         parked = [Sphere(np.array([10.0, 10.0 + i, 10.0]), self._sampler.region.radius) for i in range(cfg.n_obstacles)]
         self._collision = CollisionModel(self.robot, parked) if cfg.n_obstacles else _shared_structure(cfg.robot)
@@ -450,7 +470,8 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         cfg, rng = self.config, self.np_random
         if seed is not None:
             self._replay.clear()
-        scene = self._sampler.sample(rng)
+        focus = self._focus_sampler is not None and not options and rng.random() < cfg.focus_targets
+        scene = (self._focus_sampler if focus and self._focus_sampler is not None else self._sampler).sample(rng)
         if not options and self._replay and cfg.replay_collisions and rng.random() < cfg.replay_collisions:
             q_start, replay_target, replay_obstacles = self._replay.pop(int(rng.integers(len(self._replay))))
             options = {"q": q_start, "target": replay_target, "obstacles": replay_obstacles}

@@ -99,6 +99,15 @@ class TrainConfig:
     steps it changed (``info["shielded"]``): the squared distance to that step in action units, averaged over
     those steps. Needs an env with ``projection_m`` and delta actions; 0 (off) by default."""
 
+    init_policy: str = ""
+    """A policy folder (``policies/<name>`` or a run's ``policy/``) to fine-tune: its actor weights and its
+    observation statistics start the run, the statistics stay fixed (the network was fitted to them), and
+    the critic starts fresh (see ``critic_warmup_steps``); ``log_std_init`` sets the exploration. Its sizes
+    must match the env and ``hidden``. ``""``: a fresh actor."""
+    critic_warmup_steps: int = 0
+    """Env steps at the start of the run during which only the critic learns: a fine-tuned actor's first
+    advantages come from an untrained critic, and updating the actor on them undoes what it knew."""
+
     torch_threads: int = 1
     """torch intra-op threads in the learner; the env workers use the other core."""
     checkpoint_every: int = 100_000
@@ -127,6 +136,8 @@ class TrainConfig:
         for name in ("lr_actor", "lr_critic", "clip_eps", "gae_lambda"):
             if not getattr(self, name) > 0:
                 raise ConfigurationError(f"TrainConfig.{name} must be > 0. Got: {getattr(self, name)}")
+        if int(self.critic_warmup_steps) < 0:
+            raise ConfigurationError(f"TrainConfig.critic_warmup_steps must be >= 0. Got: {self.critic_warmup_steps}")
         if not self.imitate_projection >= 0.0:
             raise ConfigurationError(f"TrainConfig.imitate_projection must be >= 0. Got: {self.imitate_projection}")
         if self.checkpoint_every < self.batch_size:

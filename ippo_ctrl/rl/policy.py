@@ -100,13 +100,17 @@ class Policy:
         }
         return cls(weights, meta)
 
+    def weights(self) -> dict[str, np.ndarray]:
+        """The arrays of ``weights.npz`` (float64 copies): ``w0, b0, ..., obs_mean, obs_var, log_std``."""
+        arrays = {f"w{i}": w for i, w in enumerate(self._w)} | {f"b{i}": b for i, b in enumerate(self._b)}
+        arrays.update(obs_mean=self._mean, obs_var=self._var, log_std=self._log_std)
+        return {name: array.copy() for name, array in arrays.items()}
+
     def save(self, folder: str | Path) -> Path:
         """Write ``weights.npz`` and ``config.json`` to ``folder`` (what :meth:`load` reads)."""
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
-        arrays = {f"w{i}": w for i, w in enumerate(self._w)} | {f"b{i}": b for i, b in enumerate(self._b)}
-        arrays.update(obs_mean=self._mean, obs_var=self._var, log_std=self._log_std)
-        np.savez(folder / "weights.npz", **arrays)
+        np.savez(folder / "weights.npz", **self.weights())
         (folder / "config.json").write_text(json.dumps(self.meta, indent=2) + "\n")
         return folder
 

@@ -129,6 +129,8 @@ class Trainer:
         self.checkpoint_index = 0
         self.episodes: deque[dict[str, float]] = deque(maxlen=200)
         self.wall_time_before_s = 0.0
+        #: Whether the observation statistics update while training (they stay those of ``init_policy``).
+        self.update_obs_norm = not config.init_policy
         if resume:
             self._load_checkpoint()
         elif (self.out_dir / CHECKPOINT).exists():
@@ -137,6 +139,40 @@ class Trainer:
             )
         else:
             (self.out_dir / "metrics.jsonl").unlink(missing_ok=True)
+            if config.init_policy:
+                self._init_from_policy(Path(config.init_policy))
+
+    def _init_from_policy(self, folder: Path) -> None:
+        """Start the actor and the observation statistics from the policy in ``folder`` (``init_policy``)."""
+        from ippo_ctrl.rl.policy import Policy
+
+        policy = Policy.load(folder)
+        arrays = policy.weights()
+        linears = [m for m in self.actor.body if isinstance(m, torch.nn.Linear)]
+        theirs = [arrays[f"w{i}"].shape for i in range(int(policy.meta["layers"]))]
+        ours = [tuple(m.weight.shape) for m in linears]
+        if theirs != ours:
+            raise ConfigurationError(
+                f"init_policy {folder}: its layers {theirs} do not match this run's {ours} "
+                f"(observation size {self.observation_size}, hidden {self.config.hidden})"
+            )
+        clip = policy.meta.get("obs_clip")
+        if (clip is not None) != self.config.norm_obs or (clip is not None and float(clip) != self.obs_norm.clip):
+            raise ConfigurationError(
+                f"init_policy {folder}: its observation normalisation (clip {clip}) differs from this run's "
+                f"(norm_obs {self.config.norm_obs}, clip {self.obs_norm.clip})"
+            )
+        if float(policy.action_max) != float(self.actor.action_max):
+            raise ConfigurationError(
+                f"init_policy {folder}: its action_max {policy.action_max} differs from the env's "
+                f"{float(self.actor.action_max)}"
+            )
+        with torch.no_grad():
+            for i, layer in enumerate(linears):
+                layer.weight.copy_(torch.as_tensor(arrays[f"w{i}"]))
+                layer.bias.copy_(torch.as_tensor(arrays[f"b{i}"]))
+        self.obs_norm.stats.mean = arrays["obs_mean"]
+        self.obs_norm.stats.var = arrays["obs_var"]
 
     def _projection_scale(self) -> float:
         """``1 / max_delta_rad`` of the envs, after checking that they project their steps in delta mode."""
@@ -240,7 +276,7 @@ class Trainer:
                 buf_final_val.fill(0.0)
                 std = self.actor.std().detach()
                 for t in range(T):
-                    obs_n = self.obs_norm(obs) if cfg.norm_obs else obs
+                    obs_n = self.obs_norm(obs, update=self.update_obs_norm) if cfg.norm_obs else obs
                     obs_t = torch.as_tensor(obs_n, dtype=torch.float32)
                     with torch.no_grad():
                         mu = self.actor(obs_t)
@@ -372,6 +408,7 @@ class Trainer:
         if made_t is not None:
             stats["imitation_loss"] = 0.0
         n_steps = 0
+        train_actor = self.global_step > cfg.critic_warmup_steps
         for _ in range(cfg.update_epochs):
             perm = torch.as_tensor(self.rng.permutation(B))
             for start in range(0, B - cfg.minibatch_size + 1, cfg.minibatch_size):
@@ -392,10 +429,11 @@ class Trainer:
                     imitation = (weight * gap).sum() / weight.sum().clamp(min=1.0)
                     actor_loss = actor_loss + cfg.imitate_projection * imitation
                     stats["imitation_loss"] += imitation.item()
-                self.opt_actor.zero_grad()
-                actor_loss.backward()
-                torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
-                self.opt_actor.step()
+                if train_actor:
+                    self.opt_actor.zero_grad()
+                    actor_loss.backward()
+                    torch.nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.max_grad_norm)
+                    self.opt_actor.step()
 
                 critic_loss = 0.5 * (self.critic(obs_t[idx]) - ret_t[idx]).pow(2).mean()
                 self.opt_critic.zero_grad()
