@@ -25,8 +25,9 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-#: The records of a fine-tuned policy's starting point that its folder keeps in ``init/``.
+#: The records of a fine-tuned policy's starting point that its folder keeps in ``init/`` (with its evaluations).
 INIT_RECORDS = ("MODEL_CARD.md", "train_result.json", "distill_result.json", "selection.json", "metrics.csv")
+INIT_EVALUATIONS = ("eval_*/eval.json", "eval_*/eval.png")
 
 
 def _table(result: dict) -> str:
@@ -101,11 +102,14 @@ def main() -> None:
     init = Path(record["config"].get("init_policy") or "")
     if init.parts:
         kept |= {f"init/{name}": (init / name).read_bytes() for name in INIT_RECORDS if (init / name).is_file()}
+        evaluations = [path for pattern in INIT_EVALUATIONS for path in sorted(init.glob(pattern))]
+        kept |= {f"init/{path.relative_to(init)}": path.read_bytes() for path in evaluations}
     dest = REPO / "policies" / args.name
     if dest.exists():
         shutil.rmtree(dest)
     (dest / "init" if init.parts else dest).mkdir(parents=True)
     for name, content in kept.items():
+        (dest / name).parent.mkdir(parents=True, exist_ok=True)
         (dest / name).write_bytes(content)
 
     layer = json.loads(kept["config.json"]).get("clearance_layer")

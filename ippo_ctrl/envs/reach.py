@@ -470,8 +470,10 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         cfg, rng = self.config, self.np_random
         if seed is not None:
             self._replay.clear()
-        focus = self._focus_sampler is not None and not options and rng.random() < cfg.focus_targets
-        scene = (self._focus_sampler if focus and self._focus_sampler is not None else self._sampler).sample(rng)
+        sampler = self._sampler
+        if self._focus_sampler is not None and not options and rng.random() < cfg.focus_targets:
+            sampler = self._focus_sampler
+        scene = sampler.sample(rng)
         if not options and self._replay and cfg.replay_collisions and rng.random() < cfg.replay_collisions:
             q_start, replay_target, replay_obstacles = self._replay.pop(int(rng.integers(len(self._replay))))
             options = {"q": q_start, "target": replay_target, "obstacles": replay_obstacles}
