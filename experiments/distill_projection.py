@@ -279,9 +279,11 @@ def _save(
 
 
 def _student_meta(teacher_meta: dict, settings: dict, observation_size: int, layers: int) -> dict:
-    """The teacher's ``config.json`` with the student's env settings, observation size and layer count."""
+    """The teacher's ``config.json`` with the student's env settings, observation size and layer count. A
+    teacher's clearance layer is left out: the student learned to act alone, and is scored alone."""
     env_kwargs = {k: v for k, v in settings.items() if k in teacher_meta["env_kwargs"] or k == "obstacle_features"}
-    meta = {**teacher_meta, "format": FORMAT_VERSION, "env_kwargs": env_kwargs}
+    meta = {key: value for key, value in teacher_meta.items() if key != "clearance_layer"}
+    meta |= {"format": FORMAT_VERSION, "env_kwargs": env_kwargs}
     return meta | {"observation_size": observation_size, "layers": layers}
 
 
