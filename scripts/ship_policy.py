@@ -25,9 +25,16 @@ import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-#: The records of a fine-tuned policy's starting point that its folder keeps in ``init/`` (with its evaluations).
-INIT_RECORDS = ("MODEL_CARD.md", "train_result.json", "distill_result.json", "selection.json", "metrics.csv")
-INIT_EVALUATIONS = ("eval_*/eval.json", "eval_*/eval.png")
+#: The records of a fine-tuned policy's starting point that its folder keeps in ``init/`` (names or patterns).
+INIT_RECORDS = (
+    "MODEL_CARD.md",
+    "train_result.json",
+    "distill_result.json",
+    "selection.json",
+    "metrics.csv",
+    "eval_*/eval.json",
+    "eval_*/eval.png",
+)
 
 
 def _table(result: dict) -> str:
@@ -101,13 +108,11 @@ def main() -> None:
     record = json.loads(kept["train_result.json"])
     init = Path(record["config"].get("init_policy") or "")
     if init.parts:
-        kept |= {f"init/{name}": (init / name).read_bytes() for name in INIT_RECORDS if (init / name).is_file()}
-        evaluations = [path for pattern in INIT_EVALUATIONS for path in sorted(init.glob(pattern))]
-        kept |= {f"init/{path.relative_to(init)}": path.read_bytes() for path in evaluations}
+        records = [path for pattern in INIT_RECORDS for path in sorted(init.glob(pattern)) if path.is_file()]
+        kept |= {f"init/{path.relative_to(init)}": path.read_bytes() for path in records}
     dest = REPO / "policies" / args.name
     if dest.exists():
         shutil.rmtree(dest)
-    (dest / "init" if init.parts else dest).mkdir(parents=True)
     for name, content in kept.items():
         (dest / name).parent.mkdir(parents=True, exist_ok=True)
         (dest / name).write_bytes(content)

@@ -245,17 +245,13 @@ def test_a_run_fine_tunes_a_policy_from_its_weights_and_statistics(tmp_path: Pat
             np.testing.assert_array_equal(kept[name], base[name], err_msg=name)
 
     # afterwards the actor learns from where the policy was, with the policy's statistics
-    tuned = Policy.load(_fine_tune(tmp_path, critic_warmup_steps=1024)).weights()
+    tuned_cfg = small_config(total_steps=4096, init_policy=str(tmp_path / "base" / "policy"), critic_warmup_steps=1024)
+    Trainer(tuned_cfg, tmp_path / "tuned").train(progress=False)
+    tuned = Policy.load(tmp_path / "tuned" / "policy").weights()
     np.testing.assert_array_equal(tuned["obs_mean"], base["obs_mean"])
     np.testing.assert_array_equal(tuned["obs_var"], base["obs_var"])
     change = max(float(np.max(np.abs(tuned[f"w{i}"] - base[f"w{i}"]))) for i in range(3))
     assert 0.0 < change < 0.05, change  # a few small steps from the base, not a fresh network
-
-
-def _fine_tune(tmp_path: Path, **overrides: object) -> Path:
-    cfg = small_config(total_steps=4096, init_policy=str(tmp_path / "base" / "policy"), **overrides)
-    Trainer(cfg, tmp_path / "tuned").train(progress=False)
-    return tmp_path / "tuned" / "policy"
 
 
 def test_fine_tuning_refuses_a_policy_of_another_shape(tmp_path: Path) -> None:

@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from ippo_ctrl.rl.policy import FORMAT_VERSION
 
@@ -20,7 +19,7 @@ def export_policy(trainer: Trainer, folder: Path) -> Path:
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     cfg = trainer.config
-    linears = [m for m in trainer.actor.body if isinstance(m, torch.nn.Linear)]
+    linears = trainer.actor.linear_layers()
     arrays: dict[str, np.ndarray] = {}
     for i, layer in enumerate(linears):
         arrays[f"w{i}"] = layer.weight.detach().double().numpy()

@@ -44,6 +44,10 @@ class Actor(nn.Module):
     def std(self) -> torch.Tensor:
         return self.log_std.exp()
 
+    def linear_layers(self) -> list[nn.Linear]:
+        """The mean's affine layers, input first (what a policy's ``w0, b0, ...`` hold)."""
+        return [m for m in self.body if isinstance(m, nn.Linear)]
+
 
 class Critic(nn.Module):
     """State value V(s), shape (B,)."""

@@ -148,7 +148,7 @@ class Trainer:
 
         policy = Policy.load(folder)
         arrays = policy.weights()
-        linears = [m for m in self.actor.body if isinstance(m, torch.nn.Linear)]
+        linears = self.actor.linear_layers()
         theirs = [arrays[f"w{i}"].shape for i in range(int(policy.meta["layers"]))]
         ours = [tuple(m.weight.shape) for m in linears]
         if theirs != ours:
