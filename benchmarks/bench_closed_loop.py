@@ -4,7 +4,7 @@ Scenes: seeds ``EVAL_SEED_BASE + k``, k = 0 .. ``--scenes`` - 1 (the evaluation 
 training); each is the scene ``gym.make("ippo_ctrl/UR5eReachObstacles-v0").reset(seed=...)`` draws (target +
 three spheres), from the start pose ``START_Q``. Modes (``--modes``):
 
-* ``hybrid``: :class:`~ippo_ctrl.closed_loop.ClosedLoop` with ``Controller.from_pretrained("ur5e_reach_obstacles",
+* ``hybrid``: :class:`~ippo_ctrl.sim.closed_loop.ClosedLoop` with ``Controller.from_pretrained("ur5e_reach_obstacles",
   ControllerConfig(mode="hybrid"))``: PyBullet at the 2 ms control cycle, position control on the command.
   Episodes last ``--hybrid-duration`` (default 10 s) so that one run answers both "within 5 s" (the env's 100
   steps of 50 ms; the first 5 s of a longer episode are the same deterministic run) and "within 10 s" (and
@@ -12,7 +12,7 @@ three spheres), from the start pose ``START_Q``. Modes (``--modes``):
 * ``policy``: the same with ``mode="policy"`` (the policy's joint targets, smoothed and filtered), ``--duration``
   (default 5 s).
 * ``env``: the unfiltered policy in the gym env in physics mode with the policy's env kwargs (what ``ippo-ctrl
-  eval --mode physics`` runs: :func:`ippo_ctrl.rl.evaluate.run_episodes`), 100 steps of 50 ms.
+  eval --mode physics`` runs: :func:`ippo_ctrl.training.rl.evaluate.run_episodes`), 100 steps of 50 ms.
 
 Success at a threshold: the TCP error falls below it at some cycle (env: step) with no contact at or before it.
 Contacts: PyBullet's robot-obstacle, robot-table and self contacts. The acceptance targets are reported next to
@@ -43,10 +43,10 @@ import numpy as np
 from _report import code_state, load_average, machine  # benchmarks/_report.py (this script's folder is on sys.path)
 from tqdm import tqdm
 
-from ippo_ctrl.closed_loop import ClosedLoop, ClosedLoopConfig, EpisodeResult, first_success, scene_for_seed
-from ippo_ctrl.controller import Controller, ControllerConfig
-from ippo_ctrl.rl.evaluate import EVAL_SEED_BASE, EvalConfig, run_episodes
-from ippo_ctrl.rl.policy import Policy
+from ippo_ctrl.control.controller import Controller, ControllerConfig
+from ippo_ctrl.policy.policy import Policy
+from ippo_ctrl.sim.closed_loop import ClosedLoop, ClosedLoopConfig, EpisodeResult, first_success, scene_for_seed
+from ippo_ctrl.training.rl.evaluate import EVAL_SEED_BASE, EvalConfig, run_episodes
 
 RESULTS = Path(__file__).resolve().parent / "results"
 POLICY = "ur5e_reach_obstacles"

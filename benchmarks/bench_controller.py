@@ -34,13 +34,13 @@ from pathlib import Path
 import numpy as np
 
 import ippo_ctrl.safety.filter as filter_module
-from ippo_ctrl.controller import Controller, RobotState
-from ippo_ctrl.rl.policy import Policy
+from ippo_ctrl.control.controller import Controller, RobotState
+from ippo_ctrl.policy.policy import Policy
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.safety import SOLVERS, solve_qp
-from ippo_ctrl.scene import START_Q
-from ippo_ctrl.shapes import Sphere
+from ippo_ctrl.scene.sampling import START_Q
+from ippo_ctrl.scene.shapes import Sphere
 
 RESULTS = Path(__file__).resolve().parent / "results"
 Q0 = np.array(START_Q)

@@ -7,8 +7,8 @@ For each env and mode:
   each other: what two processes can get on this machine at that moment at all (its two virtual cores do not
   always give twice one core's speed), measured in the same rounds as the rest;
 * vectorised: for each ``--num-envs-*`` value, that many envs in two processes, this one and one worker
-  (:class:`ippo_ctrl.envs.BatchedVectorEnv`), counted as env steps (``num_envs`` per vector step), and its ratio
-  to single; ``vectorised_2_processes`` repeats the best of them;
+  (:class:`ippo_ctrl.training.envs.BatchedVectorEnv`), counted as env steps (``num_envs`` per vector
+  step), and its ratio to single; ``vectorised_2_processes`` repeats the best of them;
 * the same ``BatchedVectorEnv`` with every env in this process (``num_processes=1``), and the two-process
   ratio to it: what the second process adds to the same envs. Its ratio to single is what the batched step
   alone gives (a group of reaching envs steps in one ``UR5eReachEnv.step_batch`` call; more envs per call
@@ -42,7 +42,7 @@ import gymnasium as gym
 import numpy as np
 
 import ippo_ctrl  # noqa: F401  (registers the ids)
-from ippo_ctrl.envs.vector import BatchedVectorEnv, limit_threads
+from ippo_ctrl.training.envs.vector import BatchedVectorEnv, limit_threads
 
 RESULTS = Path(__file__).resolve().parent / "results"
 IDS = ("ippo_ctrl/UR5eReach-v0", "ippo_ctrl/UR5eReachObstacles-v0")

@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ippo_ctrl.features import Features
+from ippo_ctrl.policy.features import Features
 from ippo_ctrl.robot import CollisionModel, RobotModel
-from ippo_ctrl.scene import START_Q, sample_scene
+from ippo_ctrl.scene.sampling import START_Q, sample_scene
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

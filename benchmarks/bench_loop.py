@@ -55,8 +55,7 @@ from typing import Any
 import numpy as np
 from _report import code_state, load_average, machine  # benchmarks/_report.py (this script's folder is on sys.path)
 
-from ippo_ctrl.closed_loop import scene_for_seed
-from ippo_ctrl.controller import Controller, ControllerConfig
+from ippo_ctrl.control.controller import Controller, ControllerConfig
 from ippo_ctrl.hardware import (
     Backend,
     ControlLoop,
@@ -69,7 +68,8 @@ from ippo_ctrl.hardware import (
     URRTDEBackend,
 )
 from ippo_ctrl.robot.model import RobotModel
-from ippo_ctrl.scene import START_Q, Workspace
+from ippo_ctrl.scene.sampling import START_Q, Workspace
+from ippo_ctrl.sim.closed_loop import scene_for_seed
 
 RESULTS = Path(__file__).resolve().parent / "results"
 POLICY = "ur5e_reach_obstacles"

@@ -1,7 +1,7 @@
 """Time ``Policy.act`` on one observation (numpy, deterministic), for each shipped policy or a given folder.
 
 Median over ``--repeats`` blocks of ``--calls`` calls; writes ``benchmarks/results/policy.json``. A policy with
-a clearance layer (``ippo_ctrl.envs.projection.ClearanceLayer``) is timed on the observations of its own
+a clearance layer (``ippo_ctrl.policy.clearance.ClearanceLayer``) is timed on the observations of its own
 rollouts (validation seeds), since the layer's work depends on them: with the layer, the network alone
 (``act_network``), and the calls where the layer changed the action.
 
@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 
 from ippo_ctrl._resources import data_dir
-from ippo_ctrl.rl.evaluate import VALIDATION_SEED_BASE, EvalConfig, eval_env_kwargs
-from ippo_ctrl.rl.policy import Policy
+from ippo_ctrl.policy.policy import Policy
+from ippo_ctrl.training.rl.evaluate import VALIDATION_SEED_BASE, EvalConfig, eval_env_kwargs
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

@@ -5,9 +5,9 @@ Scenes: seeds ``EVAL_SEED_BASE + k``, k = 0 .. ``--scenes`` - 1 (the evaluation 
 (``--modes``: ``hybrid`` and ``policy``, ``Controller.from_pretrained("ur5e_reach_obstacles",
 ControllerConfig(mode=...))``) every scene runs ``--duration`` seconds (default 5) in
 
-* PyBullet: :class:`~ippo_ctrl.closed_loop.ClosedLoop` (velocity-level position motors, obstacles and table in
+* PyBullet: :class:`~ippo_ctrl.sim.closed_loop.ClosedLoop` (velocity-level position motors, obstacles and table in
   the world, contacts checked);
-* MuJoCo: :class:`~ippo_ctrl.sim_to_sim.MuJoCoClosedLoop` (the robot alone, from the same URDF; PD servos with
+* MuJoCo: :class:`~ippo_ctrl.sim.sim_to_sim.MuJoCoClosedLoop` (the robot alone, from the same URDF; PD servos with
   velocity feed-forward, gravity compensated, 0.1 kg m^2 armature).
 
 Reported per mode: the mean final TCP error in each simulator [mm], the mean and largest absolute per-scene gap
@@ -33,10 +33,10 @@ from typing import Any
 import numpy as np
 from _report import code_state, machine  # benchmarks/_report.py (this script's folder is on sys.path)
 
-from ippo_ctrl.closed_loop import THRESHOLDS_MM, ClosedLoop, ClosedLoopConfig, EpisodeResult, scene_for_seed
-from ippo_ctrl.controller import Controller, ControllerConfig
-from ippo_ctrl.rl.evaluate import EVAL_SEED_BASE
-from ippo_ctrl.sim_to_sim import MuJoCoClosedLoop
+from ippo_ctrl.control.controller import Controller, ControllerConfig
+from ippo_ctrl.sim.closed_loop import THRESHOLDS_MM, ClosedLoop, ClosedLoopConfig, EpisodeResult, scene_for_seed
+from ippo_ctrl.sim.sim_to_sim import MuJoCoClosedLoop
+from ippo_ctrl.training.rl.evaluate import EVAL_SEED_BASE
 
 RESULTS = Path(__file__).resolve().parent / "results"
 POLICY = "ur5e_reach_obstacles"

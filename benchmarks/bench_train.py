@@ -4,7 +4,7 @@ Both learners use one torch thread and two env processes on this 2-core machine 
 SB3: ``SubprocVecEnv`` with two envs, its standard way to use both cores), the paper's network (two tanh
 layers of 256), PPO's clip 0.2, gamma 0.99, GAE 0.95, 10 epochs and a 4096-step batch, on the env settings of
 the shipped ``ur5e_reach`` policy's first training run (``ENV_KWARGS``). After training, both
-deterministic policies are scored with the paper's protocol (``ippo_ctrl.rl.evaluate``) on the same seeded
+deterministic policies are scored with the paper's protocol (``ippo_ctrl.training.rl.evaluate``) on the same seeded
 episodes. Writes ``benchmarks/results/train.json``.
 
     python benchmarks/bench_train.py                         # 1e6 steps each, physics mode (the env default)
@@ -25,10 +25,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from ippo_ctrl.rl.config import TrainConfig
-from ippo_ctrl.rl.evaluate import EvalConfig, run_episodes, score, success_at
-from ippo_ctrl.rl.policy import Policy
-from ippo_ctrl.rl.trainer import Trainer
+from ippo_ctrl.policy.policy import Policy
+from ippo_ctrl.training.rl.config import TrainConfig
+from ippo_ctrl.training.rl.evaluate import EvalConfig, run_episodes, score, success_at
+from ippo_ctrl.training.rl.trainer import Trainer
 
 RESULTS = Path(__file__).resolve().parent / "results"
 #: The env settings and trainer overrides of the shipped ``ur5e_reach`` policy's first run (see its card), SB3 gets

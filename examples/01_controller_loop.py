@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 
 from ippo_ctrl import Controller, RobotState, Sphere
-from ippo_ctrl.controller import ControllerConfig
-from ippo_ctrl.rl.policy import Policy
-from ippo_ctrl.scene import START_Q
+from ippo_ctrl.control.controller import ControllerConfig
+from ippo_ctrl.policy.policy import Policy
+from ippo_ctrl.scene.sampling import START_Q
 
 
 def main(cycles: int = 1500) -> float:

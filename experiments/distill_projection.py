@@ -1,6 +1,6 @@
 """Distil the env's step projection into a policy network (DAgger): the experiment of the obstacle card.
 
-The teacher is a trained policy whose actions pass through :class:`ippo_ctrl.envs.projection.StepProjection`
+The teacher is a trained policy whose actions pass through :class:`ippo_ctrl.policy.clearance.StepProjection`
 (every link kept ``--clearance`` from obstacles, table and itself); the student is a network of the paper's
 shape that acts alone. Each round the student drives ``--episodes`` training scenes without any projection,
 every state it visits is labelled with the teacher's projected action, and the student is refitted on all the
@@ -38,8 +38,8 @@ import numpy as np
 import torch
 
 import ippo_ctrl  # noqa: F401  (registers the env ids)
-from ippo_ctrl.envs.projection import StepProjection
-from ippo_ctrl.rl.policy import FORMAT_VERSION, Policy
+from ippo_ctrl.policy.clearance import StepProjection
+from ippo_ctrl.policy.policy import FORMAT_VERSION, Policy
 
 VALIDATION_SEED = 2147600000
 TRAINING_SEED = 10_000_000

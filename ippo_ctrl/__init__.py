@@ -1,11 +1,19 @@
-"""ippo-ctrl: safe learned reaching for the UR5e.
+"""ippo-ctrl: safe learned reaching for robot arms.
 
-An IPPO policy proposes joint targets, a model-based safety layer makes them safe and smooth, and a hardware
-layer sends them to a robot. This package root imports nothing that needs a simulator.
+A learned policy proposes joint targets; a model-based safety layer makes every command safe and smooth; a
+hardware layer sends it to the robot. This root imports the deployable core only (no torch, no simulator,
+no Gymnasium)::
+
+    from ippo_ctrl import Controller, RobotState, Sphere
+
+    controller = Controller.from_pretrained("ur5e_reach_obstacles")
+    controller.set_target([0.5, 0.2, 0.3])            # [m], base frame
+    controller.set_obstacles([Sphere([0.4, 0.1, 0.3], 0.05)])
+    command = controller.step(RobotState(q, qd, t))   # q, qd: shape (nq,); command.q, .qd, .qdd: (nq,)
 """
 
-from ippo_ctrl import _registration  # noqa: F401  (registers the Gymnasium envs; imports no simulator)
-from ippo_ctrl.controller import Controller, JointCommand, RobotState
+from ippo_ctrl import _gymnasium
+from ippo_ctrl.control.controller import Controller, ControllerConfig, Diagnostics, JointCommand, RobotState
 from ippo_ctrl.exceptions import (
     ConfigurationError,
     DataFileError,
@@ -13,20 +21,30 @@ from ippo_ctrl.exceptions import (
     IppoCtrlError,
     UnknownNameError,
 )
-from ippo_ctrl.shapes import HalfSpace, Sphere
+from ippo_ctrl.policy.policy import Policy
+from ippo_ctrl.robot.model import RobotModel
+from ippo_ctrl.safety.filter import SafetyConfig
+from ippo_ctrl.scene.shapes import HalfSpace, Sphere
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "ConfigurationError",
     "Controller",
+    "ControllerConfig",
     "DataFileError",
+    "Diagnostics",
     "HalfSpace",
     "InvalidInputError",
     "IppoCtrlError",
     "JointCommand",
+    "Policy",
+    "RobotModel",
     "RobotState",
+    "SafetyConfig",
     "Sphere",
     "UnknownNameError",
     "__version__",
 ]
+
+_gymnasium.install()

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from ippo_ctrl.exceptions import ConfigurationError, IppoCtrlError
-from ippo_ctrl.rl.evaluate import EVAL_SEED_BASE, VALIDATION_SEED_BASE
+from ippo_ctrl.training.rl.evaluate import EVAL_SEED_BASE, VALIDATION_SEED_BASE
 
 
 def _positive_int(text: str) -> int:
@@ -58,8 +58,8 @@ def _steps(text: str) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from ippo_ctrl.rl.config import TrainConfig
-    from ippo_ctrl.rl.trainer import Trainer
+    from ippo_ctrl.training.rl.config import TrainConfig
+    from ippo_ctrl.training.rl.trainer import Trainer
 
     env_kwargs = _env_kwargs(args)
     overrides = _key_values(args.set, "--set")
@@ -93,8 +93,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from ippo_ctrl.rl.evaluate import EvalConfig, evaluate, success_at
-    from ippo_ctrl.rl.policy import Policy
+    from ippo_ctrl.policy.policy import Policy
+    from ippo_ctrl.training.rl.evaluate import EvalConfig, evaluate, success_at
 
     path = Path(args.policy)
     policy = Policy.load(path) if (path / "config.json").is_file() else Policy.from_pretrained(args.policy)
@@ -124,7 +124,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_select(args: argparse.Namespace) -> int:
-    from ippo_ctrl.rl.evaluate import EvalConfig, rank_snapshots
+    from ippo_ctrl.training.rl.evaluate import EvalConfig, rank_snapshots
 
     config = EvalConfig(episodes=args.episodes, seed=args.seed, env_kwargs=_env_kwargs(args))
     at = f"{args.threshold:g} mm"
@@ -180,9 +180,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from ippo_ctrl.experiments import report
-    from ippo_ctrl.experiments.grid import load_grid
-    from ippo_ctrl.experiments.sweep import aggregate, pending_runs, run_sweep
+    from ippo_ctrl.training.experiments import report
+    from ippo_ctrl.training.experiments.grid import load_grid
+    from ippo_ctrl.training.experiments.sweep import aggregate, pending_runs, run_sweep
 
     grid = load_grid(args.grid)
     todo = pending_runs(grid)
@@ -322,7 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
     sweep = sub.add_parser(
         "sweep",
         help="run a grid of (method, task, seed, budget) on Ray; resumable; one results JSON, figures",
-        description="Run every unfinished run of the grid file (see ippo_ctrl/experiments/grid.py for its keys) "
+        description="Run every unfinished run of the grid file (see ippo_ctrl/training/experiments/grid.py for its "
+        "keys) "
         "as Ray tasks of one CPU each, on a local Ray instance or a cluster (--address). Finished runs (their "
         "result.json exists) are never redone, so a killed sweep is resumed by running it again. Writes "
         "results.json to the grid's out folder after every run; --plot adds the figures and the table.",

@@ -11,11 +11,11 @@ from typing import Any, TypeVar
 import numpy as np
 import pytest
 
-from ippo_ctrl.closed_loop import scene_for_seed
-from ippo_ctrl.controller import Controller, ControllerConfig, JointCommand
+from ippo_ctrl.control.controller import Controller, ControllerConfig, JointCommand
 from ippo_ctrl.hardware import Backend
 from ippo_ctrl.robot.model import JointLimits
-from ippo_ctrl.scene import Scene
+from ippo_ctrl.scene.sampling import Scene
+from ippo_ctrl.sim.closed_loop import scene_for_seed
 
 B = TypeVar("B", bound=Backend)
 

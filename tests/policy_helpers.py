@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from ippo_ctrl.rl.policy import Policy
+from ippo_ctrl.policy.policy import Policy
 
 
 def write_random_policy(

@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ippo_ctrl.envs import UR5eReachEnv, UR5eReachObstacles
-from ippo_ctrl.envs.projection import ClearanceLayer, StepProjection
 from ippo_ctrl.exceptions import ConfigurationError, DataFileError, UnknownNameError
-from ippo_ctrl.features import observation_size
-from ippo_ctrl.rl.policy import Policy
+from ippo_ctrl.policy.clearance import ClearanceLayer, StepProjection
+from ippo_ctrl.policy.features import observation_size
+from ippo_ctrl.policy.policy import Policy
 from ippo_ctrl.robot.collision import CollisionModel
+from ippo_ctrl.training.envs import UR5eReachEnv, UR5eReachObstacles
 from tests.policy_helpers import write_random_policy
 
 CLEARANCE = 0.03

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from ippo_ctrl.cli import main
-from ippo_ctrl.rl.evaluate import EVAL_SEED_BASE, VALIDATION_SEED_BASE, success_at
+from ippo_ctrl.training.rl.evaluate import EVAL_SEED_BASE, VALIDATION_SEED_BASE, success_at
 
 
 def test_demo_writes_table_json_and_figure(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

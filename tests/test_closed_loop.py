@@ -1,4 +1,4 @@
-"""The Controller in closed loop with PyBullet (ippo_ctrl.closed_loop): same scenes as the env, reaches without
+"""The Controller in closed loop with PyBullet (ippo_ctrl.sim.closed_loop): same scenes as the env, reaches without
 contact, tracks the command, survives a moving obstacle, and reports what its trace shows.
 
 Seeds are below 2**31 (training range), never the evaluation seeds the benchmark scores.
@@ -14,7 +14,11 @@ import numpy as np
 import pytest
 
 import ippo_ctrl  # noqa: F401  (registers the env ids)
-from ippo_ctrl.closed_loop import (
+from ippo_ctrl.control.controller import Controller, ControllerConfig
+from ippo_ctrl.exceptions import ConfigurationError
+from ippo_ctrl.robot.model import RobotModel
+from ippo_ctrl.scene.shapes import Sphere
+from ippo_ctrl.sim.closed_loop import (
     ClosedLoop,
     ClosedLoopConfig,
     ObstacleMotion,
@@ -22,10 +26,6 @@ from ippo_ctrl.closed_loop import (
     first_success,
     scene_for_seed,
 )
-from ippo_ctrl.controller import Controller, ControllerConfig
-from ippo_ctrl.exceptions import ConfigurationError
-from ippo_ctrl.robot.model import RobotModel
-from ippo_ctrl.shapes import Sphere
 
 POLICY = "ur5e_reach_obstacles"
 #: PyBullet's closest points read up to 1 mm below Coal's exact capsule distances (its collision margin).

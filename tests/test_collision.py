@@ -7,7 +7,7 @@ import pytest
 
 from ippo_ctrl import Sphere
 from ippo_ctrl.robot import FEATURE_LINKS, CollisionModel, RobotModel
-from ippo_ctrl.scene import START_Q
+from ippo_ctrl.scene.sampling import START_Q
 
 
 def point_segment_distance(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> float:

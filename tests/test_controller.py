@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 
 import ippo_ctrl
-from ippo_ctrl.controller import Controller, ControllerConfig, JointCommand, RobotState
+from ippo_ctrl.control.controller import Controller, ControllerConfig, JointCommand, RobotState
+from ippo_ctrl.control.smoothing import Smoother
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError, UnknownNameError
-from ippo_ctrl.rl.policy import Policy
+from ippo_ctrl.policy.policy import Policy
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.safety import MotionState, SafetyConfig
-from ippo_ctrl.scene import START_Q
-from ippo_ctrl.shapes import Sphere
-from ippo_ctrl.smoothing import Smoother
+from ippo_ctrl.scene.sampling import START_Q
+from ippo_ctrl.scene.shapes import Sphere
 from tests.hil_helpers import scene_on
 from tests.policy_helpers import ScriptedPolicy, random_policy
 
@@ -324,7 +324,7 @@ class RecordingPolicy(ScriptedPolicy):
 def test_geometry_observation_slots(tmp_path: Path, count: int) -> None:
     """A policy trained on ``obstacle_features="geometry"`` sees the nearest obstacles first, each with its
     six geometry values; empty slots hold an obstacle far above."""
-    from ippo_ctrl.features import Features
+    from ippo_ctrl.policy.features import Features
     from ippo_ctrl.robot.collision import CollisionModel
 
     kwargs = {"env_kwargs": {"obstacle_features": "geometry"}}
@@ -358,7 +358,7 @@ def test_geometry_observation_slots(tmp_path: Path, count: int) -> None:
 def test_query_observation_prepared_a_cycle_early_is_the_query_cycles_own(tmp_path: Path) -> None:
     """The observation a query uses (computed at the end of the cycle before) is the features at the last
     command with the current target; a target set in between is seen at once."""
-    from ippo_ctrl.features import Features
+    from ippo_ctrl.policy.features import Features
     from ippo_ctrl.robot.collision import CollisionModel
 
     policy = RecordingPolicy.make(tmp_path / "r", observation_size=19)
@@ -403,7 +403,7 @@ def test_a_capsule_tilting_past_level_near_the_table_is_braked_in_time() -> None
 def test_gradient_observation_slots(tmp_path: Path) -> None:
     """A policy trained on ``obstacle_features="gradient"``: the nearest obstacles first, each with its six
     distance derivatives; an empty slot is far and does not change."""
-    from ippo_ctrl.features import Features
+    from ippo_ctrl.policy.features import Features
     from ippo_ctrl.robot.collision import CollisionModel
 
     kwargs = {"env_kwargs": {"obstacle_features": "gradient"}}

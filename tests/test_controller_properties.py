@@ -19,11 +19,11 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from ippo_ctrl.controller import Controller, ControllerConfig, RobotState
+from ippo_ctrl.control.controller import Controller, ControllerConfig, RobotState
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import RobotModel
-from ippo_ctrl.scene import START_Q
-from ippo_ctrl.shapes import Sphere
+from ippo_ctrl.scene.sampling import START_Q
+from ippo_ctrl.scene.shapes import Sphere
 from tests.policy_helpers import ScriptedPolicy
 
 DT = 0.002

@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from ippo_ctrl.envs import UR5eReachEnv
-from ippo_ctrl.envs.vector import _batch_stepper
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError
-from ippo_ctrl.features import assemble, assemble_rows
-from ippo_ctrl.reward import RewardConfig, reach_reward, reach_rewards
+from ippo_ctrl.policy.features import assemble, assemble_rows
+from ippo_ctrl.training.envs import UR5eReachEnv
+from ippo_ctrl.training.envs.vector import _batch_stepper
+from ippo_ctrl.training.reward import RewardConfig, reach_reward, reach_rewards
 
 N = 5
 LOW = np.array([1.57, -0.3, 0.6, -1.57, -1.57, 0.0])  # the wrist 12 mm above the table
@@ -150,7 +150,7 @@ def test_assemble_rows_equals_assemble() -> None:
 def test_the_vector_env_steps_its_groups_batched_with_the_envs_own_values() -> None:
     import gymnasium as gym
 
-    from ippo_ctrl.envs.vector import make_vector_env
+    from ippo_ctrl.training.envs.vector import make_vector_env
 
     env_id, kwargs = "ippo_ctrl/UR5eReachObstacles-v0", {"mode": "kinematic", "episode_steps": 4}
     venv = make_vector_env(env_id, num_envs=3, num_processes=1, **kwargs)

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ippo_ctrl.envs import UR5eReachObstacles
-from ippo_ctrl.envs.projection import StepProjection
 from ippo_ctrl.exceptions import ConfigurationError
-from ippo_ctrl.scene import START_Q
-from ippo_ctrl.shapes import Sphere
+from ippo_ctrl.policy.clearance import StepProjection
+from ippo_ctrl.scene.sampling import START_Q
+from ippo_ctrl.scene.shapes import Sphere
+from ippo_ctrl.training.envs import UR5eReachObstacles
 
 CLEARANCE = 0.03
 STEP = 0.1

@@ -1,4 +1,4 @@
-"""The paper's reward (ippo_ctrl/reward.py) on hand-computed cases."""
+"""The paper's reward (ippo_ctrl/training/reward.py) on hand-computed cases."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import re
 import pytest
 
 from ippo_ctrl.exceptions import ConfigurationError, UnknownNameError
-from ippo_ctrl.reward import REWARDS, RewardConfig, obstacle_penalty, reach_reward, reward_config
+from ippo_ctrl.training.reward import REWARDS, RewardConfig, obstacle_penalty, reach_reward, reward_config
 
 
 def test_defaults_are_the_papers_constants() -> None:

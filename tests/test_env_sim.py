@@ -12,7 +12,7 @@ import pytest
 from ippo_ctrl import Sphere
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.robot import CollisionModel, RobotModel
-from ippo_ctrl.scene import START_Q
+from ippo_ctrl.scene.sampling import START_Q
 from ippo_ctrl.sim import PyBulletSim, SimConfig, SimError
 
 
@@ -159,9 +159,9 @@ def test_gui_without_display_raises(robot: RobotModel, monkeypatch: pytest.Monke
 def test_only_sim_imports_pybullet() -> None:
     """``import ippo_ctrl`` registers the envs but loads neither pybullet nor the env modules."""
     code = (
-        "import sys, ippo_ctrl, ippo_ctrl.features, ippo_ctrl.envs, gymnasium;"
+        "import sys, ippo_ctrl, ippo_ctrl.policy.features, ippo_ctrl.training.envs, gymnasium;"
         "assert 'pybullet' not in sys.modules, 'pybullet';"
-        "assert 'ippo_ctrl.envs.reach' not in sys.modules, 'reach';"
+        "assert 'ippo_ctrl.training.envs.reach' not in sys.modules, 'reach';"
         "assert 'ippo_ctrl/UR5eReach-v0' in gymnasium.registry;"
         "assert 'ippo_ctrl/UR5eReachObstacles-v0' in gymnasium.registry"
     )

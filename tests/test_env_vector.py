@@ -1,4 +1,4 @@
-"""Vectorised envs (ippo_ctrl/envs/vector.py): same results as the single envs, same-step autoreset."""
+"""Vectorised envs (ippo_ctrl/training/envs/vector.py): same results as the single envs, same-step autoreset."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import ippo_ctrl  # noqa: F401  (registers the ids)
-from ippo_ctrl.envs.vector import BatchedVectorEnv, WorkerError, make_vector_env, stack_infos
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError
+from ippo_ctrl.training.envs.vector import BatchedVectorEnv, WorkerError, make_vector_env, stack_infos
 
 ENV_ID = "ippo_ctrl/UR5eReachObstacles-v0"
 

@@ -13,10 +13,10 @@ from gymnasium.utils.passive_env_checker import env_render_passive_checker
 
 import ippo_ctrl  # noqa: F401  (registers the ids)
 from ippo_ctrl import Sphere
-from ippo_ctrl.envs import UR5eReachEnv, UR5eReachObstacles
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError, UnknownNameError
-from ippo_ctrl.reward import RewardConfig, reach_reward
-from ippo_ctrl.scene import START_Q
+from ippo_ctrl.scene.sampling import START_Q
+from ippo_ctrl.training.envs import UR5eReachEnv, UR5eReachObstacles
+from ippo_ctrl.training.reward import RewardConfig, reach_reward
 
 IDS = ("ippo_ctrl/UR5eReach-v0", "ippo_ctrl/UR5eReachObstacles-v0")
 MODES = ("physics", "kinematic")
@@ -177,7 +177,7 @@ def test_replay_collisions_brings_a_collision_scene_back_once() -> None:
 
 
 def test_focus_targets_draws_that_share_of_the_targets_from_the_far_low_shell() -> None:
-    from ippo_ctrl.envs.reach import FOCUS_WORKSPACE
+    from ippo_ctrl.training.envs.reach import FOCUS_WORKSPACE
 
     def targets(**kwargs: object) -> np.ndarray:
         env = UR5eReachEnv(mode="kinematic", **kwargs)  # type: ignore[arg-type]
@@ -200,7 +200,7 @@ def test_focus_targets_draws_that_share_of_the_targets_from_the_far_low_shell() 
 
 
 def test_evaluation_turns_training_only_settings_off() -> None:
-    from ippo_ctrl.rl.evaluate import EvalConfig, eval_env_kwargs
+    from ippo_ctrl.training.rl.evaluate import EvalConfig, eval_env_kwargs
 
     class _Trained:
         env_id = "ippo_ctrl/UR5eReachObstacles-v0"

@@ -9,7 +9,7 @@ import pytest
 
 from ippo_ctrl import Sphere
 from ippo_ctrl.exceptions import UnknownNameError
-from ippo_ctrl.features import (
+from ippo_ctrl.policy.features import (
     BASE_NAMES,
     ERROR_INDEX,
     OBSERVATION_NAMES,
@@ -19,7 +19,7 @@ from ippo_ctrl.features import (
 )
 from ippo_ctrl.robot import CollisionModel, RobotModel
 from ippo_ctrl.robot.collision import FEATURE_LINKS
-from ippo_ctrl.scene import START_Q, Scene, SceneSampler
+from ippo_ctrl.scene.sampling import START_Q, Scene, SceneSampler
 from tests.dh_oracle import dh_frames
 
 

@@ -1,6 +1,6 @@
 """ControlLoop-level faults over the real backends: CANBackend + ``hil.can_drives`` and URRTDEBackend + ``hil.ur_sim``.
 
-Each scenario runs the hybrid controller on a scene from ``ippo_ctrl.closed_loop.scene_for_seed`` (a seed
+Each scenario runs the hybrid controller on a scene from ``ippo_ctrl.sim.closed_loop.scene_for_seed`` (a seed
 below 2**31), injects the fault from the ``until`` callback once the arm is moving (cycle :data:`FAULT_CYCLE`),
 and checks what every fault must give: ``run`` returns (no exception escapes), the result names the fault,
 ``backend.stop()`` was called and reached the robot, and every command the backend accepted is within the
@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from ippo_ctrl.controller import Controller, JointCommand, RobotState
+from ippo_ctrl.control.controller import Controller, JointCommand, RobotState
 from ippo_ctrl.hardware import (
     BackendError,
     CANBackend,
@@ -46,7 +46,7 @@ from ippo_ctrl.hardware import (
     SimulatedClock,
     URRTDEBackend,
 )
-from ippo_ctrl.scene import START_Q, Scene
+from ippo_ctrl.scene.sampling import START_Q, Scene
 from tests.hil_helpers import (
     FAULT_CYCLE,
     assert_commands_within_limits,

@@ -1,7 +1,7 @@
 """The hardware layer: backends, the 500 Hz ControlLoop in closed loop, and every fault ending in a stop.
 
 All runs but one use the simulated clock (no sleeping; deterministic). Scenes come from
-``ippo_ctrl.closed_loop.scene_for_seed`` with seeds below 2**31 (training range, never the evaluation seeds).
+``ippo_ctrl.sim.closed_loop.scene_for_seed`` with seeds below 2**31 (training range, never the evaluation seeds).
 In every fault scenario the same things hold (:func:`assert_stopped_safely`): the run returned (no exception
 escaped), the backend was commanded to stop, every command it accepted is within the controller's limits,
 the arm comes to rest, and the result says why.
@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from ippo_ctrl.controller import Controller, ControllerConfig, JointCommand, RobotState
+from ippo_ctrl.control.controller import Controller, ControllerConfig, JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError, IppoCtrlError
 from ippo_ctrl.hardware import (
     Backend,
@@ -36,7 +36,7 @@ from ippo_ctrl.hardware import (
     SimulatedClock,
 )
 from ippo_ctrl.robot.collision import CollisionModel
-from ippo_ctrl.scene import START_Q, Scene
+from ippo_ctrl.scene.sampling import START_Q, Scene
 from tests.hil_helpers import FAULT_CYCLE, assert_commands_within_limits, hybrid_controller, scene_on
 
 #: A realistic mock: 4 ms tracking lag, a cycle of latency each way, noise, 2 % dropped packets.

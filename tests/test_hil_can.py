@@ -19,7 +19,7 @@ import pytest
 can = pytest.importorskip("can", reason="python-can is not installed (pip install python-can)")
 
 from hil.can_drives import DriveSim, parse_nodes, transition  # noqa: E402
-from ippo_ctrl.controller import JointCommand  # noqa: E402
+from ippo_ctrl.control.controller import JointCommand  # noqa: E402
 from ippo_ctrl.hardware import (  # noqa: E402
     BackendError,
     CANBackend,
@@ -31,7 +31,7 @@ from ippo_ctrl.hardware import (  # noqa: E402
 )
 from ippo_ctrl.hardware import cia402 as c  # noqa: E402
 from ippo_ctrl.robot.collision import CollisionModel  # noqa: E402
-from ippo_ctrl.scene import START_Q  # noqa: E402
+from ippo_ctrl.scene.sampling import START_Q  # noqa: E402
 from tests.hil_helpers import assert_commands_within_limits, hybrid_controller, recording, scene_on  # noqa: E402
 
 NODES = (1, 2, 3, 4, 5, 6)

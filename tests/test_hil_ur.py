@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from hil.ur_sim import SAFETY_EMERGENCY_STOP, URSimProcess, rtde_type
-from ippo_ctrl.controller import JointCommand
+from ippo_ctrl.control.controller import JointCommand
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.hardware import (
     BackendError,

@@ -8,7 +8,7 @@ what that script does with the RTDE registers (:class:`hil.ur_sim.ControlScript`
 with the lag model of :func:`hil.ur_sim.servo_time_constant`.
 
 The loop runs on :class:`~ippo_ctrl.hardware.RealClock` (the RTDE link is real TCP), with a scene from
-``ippo_ctrl.closed_loop.scene_for_seed(1008)`` (a seed below 2**31), the arm moving at ~0.8 rad/s when a
+``ippo_ctrl.sim.closed_loop.scene_for_seed(1008)`` (a seed below 2**31), the arm moving at ~0.8 rad/s when a
 fault is injected (cycle :data:`FAULT_CYCLE`). On a shared 2-core machine cycles can be late and the simulator
 (a Python process) can itself fall behind by a few ms (rarely tens), so the loop tolerates 50 missed deadlines
 in a row and 50 stale states (100 ms) before it ends a run; the fault checks do not depend on when exactly the
@@ -40,7 +40,7 @@ from hil.ur_sim import (
     URSimProcess,
     servo_time_constant,
 )
-from ippo_ctrl.controller import Controller
+from ippo_ctrl.control.controller import Controller
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.hardware import (
     BackendError,
@@ -56,7 +56,7 @@ from ippo_ctrl.hardware import (
     brake_step,
 )
 from ippo_ctrl.robot.collision import CollisionModel
-from ippo_ctrl.scene import START_Q, Scene
+from ippo_ctrl.scene.sampling import START_Q, Scene
 from tests.hil_helpers import (
     FAULT_CYCLE,
     UR_RTDE_PORTS,

@@ -9,10 +9,10 @@ import pytest
 import torch
 
 from ippo_ctrl import ConfigurationError
-from ippo_ctrl.rl import aep, feedback
-from ippo_ctrl.rl.config import PRESETS, TrainConfig
-from ippo_ctrl.rl.gae import gae
-from ippo_ctrl.rl.normalization import ObservationNormalizer, RewardScaler, RunningMeanStd
+from ippo_ctrl.training.rl import aep, feedback
+from ippo_ctrl.training.rl.config import PRESETS, TrainConfig
+from ippo_ctrl.training.rl.gae import gae
+from ippo_ctrl.training.rl.normalization import ObservationNormalizer, RewardScaler, RunningMeanStd
 
 
 def test_gae_constant_discount_by_hand() -> None:
@@ -145,7 +145,7 @@ def test_config_validation(kwargs: dict, message: str) -> None:
 
 
 def test_random_policy_saves_and_loads(tmp_path) -> None:
-    from ippo_ctrl.rl.policy import Policy
+    from ippo_ctrl.policy.policy import Policy
 
     policy = Policy.random(16, (32, 32), seed=4, env_kwargs={"dt_s": 0.05})
     loaded = Policy.load(policy.save(tmp_path / "p"))

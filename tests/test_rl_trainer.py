@@ -15,10 +15,10 @@ import pytest
 import torch
 
 from ippo_ctrl import ConfigurationError, InvalidInputError
-from ippo_ctrl.rl.config import TrainConfig
-from ippo_ctrl.rl.evaluate import THRESHOLDS_MM, EvalConfig, evaluate
-from ippo_ctrl.rl.policy import Policy
-from ippo_ctrl.rl.trainer import CHECKPOINT, Trainer
+from ippo_ctrl.policy.policy import Policy
+from ippo_ctrl.training.rl.config import TrainConfig
+from ippo_ctrl.training.rl.evaluate import THRESHOLDS_MM, EvalConfig, evaluate
+from ippo_ctrl.training.rl.trainer import CHECKPOINT, Trainer
 
 KINEMATIC = {"mode": "kinematic"}
 
@@ -71,8 +71,8 @@ def test_killed_and_resumed_run_ends_with_the_same_parameters(tmp_path: Path) ->
     killed = tmp_path / "killed"
     script = (
         "import sys; from pathlib import Path\n"
-        "from ippo_ctrl.rl.config import TrainConfig\n"
-        "from ippo_ctrl.rl.trainer import Trainer\n"
+        "from ippo_ctrl.training.rl.config import TrainConfig\n"
+        "from ippo_ctrl.training.rl.trainer import Trainer\n"
         f"cfg = TrainConfig.from_dict({cfg.to_dict()!r})\n"
         f"Trainer(cfg, Path({str(killed)!r})).train(progress=False)\n"
     )

@@ -21,8 +21,8 @@ from ippo_ctrl.safety import (
     velocity_limit,
 )
 from ippo_ctrl.safety._pair_rows import DamperParams, damper_rows
-from ippo_ctrl.scene import START_Q
-from ippo_ctrl.shapes import Sphere
+from ippo_ctrl.scene.sampling import START_Q
+from ippo_ctrl.scene.shapes import Sphere
 from tests.jacobian_oracle import compute_jacobians, distance_gradient, point_jacobian
 
 DT = 0.002

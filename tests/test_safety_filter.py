@@ -20,8 +20,8 @@ from ippo_ctrl.safety import (
     solve_qp,
     with_slack,
 )
-from ippo_ctrl.scene import START_Q
-from ippo_ctrl.shapes import Sphere
+from ippo_ctrl.scene.sampling import START_Q
+from ippo_ctrl.scene.shapes import Sphere
 
 
 def _state(q: object = START_Q) -> MotionState:

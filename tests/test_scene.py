@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from ippo_ctrl import ConfigurationError
 from ippo_ctrl.robot import RobotModel
-from ippo_ctrl.scene import START_Q, ObstacleRegion, SceneSampler, Workspace
+from ippo_ctrl.scene.sampling import START_Q, ObstacleRegion, SceneSampler, Workspace
 
 ROBOT = RobotModel.from_name("ur5e")
 SAMPLER = SceneSampler(ROBOT, n_obstacles=3)

@@ -9,8 +9,8 @@ import pytest
 
 from ippo_ctrl import Controller
 from ippo_ctrl._resources import data_dir
-from ippo_ctrl.rl.evaluate import EvalConfig, evaluate
-from ippo_ctrl.rl.policy import Policy
+from ippo_ctrl.policy.policy import Policy
+from ippo_ctrl.training.rl.evaluate import EvalConfig, evaluate
 
 SHIPPED = {"ur5e_reach": 16, "ur5e_reach_obstacles": 37}
 

@@ -1,5 +1,5 @@
 """MuJoCo built from the same URDF puts every link frame where Pinocchio does, its servos hold and track, and
-the hybrid Controller reaches a seeded target in it (ippo_ctrl.sim.MuJoCoSim, ippo_ctrl.sim_to_sim).
+the hybrid Controller reaches a seeded target in it (ippo_ctrl.sim.MuJoCoSim, ippo_ctrl.sim.sim_to_sim).
 
 Seeds are below 2**31 (training range), never the evaluation seeds the benchmark scores.
 """
@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 
 from ippo_ctrl.robot import RobotModel
-from ippo_ctrl.scene import START_Q
+from ippo_ctrl.scene.sampling import START_Q
 
 pytest.importorskip("mujoco")
 
-from ippo_ctrl.closed_loop import ClosedLoopConfig, scene_for_seed
-from ippo_ctrl.controller import Controller, ControllerConfig
+from ippo_ctrl.control.controller import Controller, ControllerConfig
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.sim import MuJoCoSim, MuJoCoSimConfig
-from ippo_ctrl.sim_to_sim import MuJoCoClosedLoop
+from ippo_ctrl.sim.closed_loop import ClosedLoopConfig, scene_for_seed
+from ippo_ctrl.sim.sim_to_sim import MuJoCoClosedLoop
 
 
 @pytest.mark.parametrize("name", ["ur5e", "ur5e_2f140"])
@@ -106,7 +106,7 @@ def test_hybrid_reaches_2_mm_in_mujoco() -> None:
 
 def test_hybrid_final_error_matches_pybullet_on_a_scene() -> None:
     """The Sim-to-Sim acceptance on one scene: PyBullet and MuJoCo end within 0.5 mm of each other's error."""
-    from ippo_ctrl.closed_loop import ClosedLoop
+    from ippo_ctrl.sim.closed_loop import ClosedLoop
 
     config = ClosedLoopConfig(duration_s=4.0)
     pb_ctrl = Controller.from_pretrained("ur5e_reach_obstacles", config=ControllerConfig(mode="hybrid"))

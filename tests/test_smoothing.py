@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ippo_ctrl.control.smoothing import Smoother, SmoothingError
 from ippo_ctrl.exceptions import IppoCtrlError
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.safety import MotionState
-from ippo_ctrl.smoothing import Smoother, SmoothingError
 
 DT = 0.002
 LIM = RobotModel.from_name("ur5e").limits

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 
 from ippo_ctrl.exceptions import ConfigurationError
-from ippo_ctrl.experiments.grid import load_grid
-from ippo_ctrl.experiments.report import binomial_half_width, comparison_markdown, mean_ci, summarize, verdict
+from ippo_ctrl.training.experiments.grid import load_grid
+from ippo_ctrl.training.experiments.report import binomial_half_width, comparison_markdown, mean_ci, summarize, verdict
 
 TINY = """
 out = "out"
@@ -191,7 +191,7 @@ def test_sweep_resumes_after_kill_without_redoing_finished_runs(tmp_path: Path) 
 
 def test_a_baseline_continues_from_its_checkpoint(tmp_path: Path) -> None:
     pytest.importorskip("stable_baselines3")
-    from ippo_ctrl.experiments.baselines import train_sb3
+    from ippo_ctrl.training.experiments.baselines import train_sb3
 
     grid = load_grid(_grid_file(tmp_path))
     task = grid.tasks[0]

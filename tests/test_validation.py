@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from ippo_ctrl import HalfSpace, InvalidInputError, IppoCtrlError, Sphere, UnknownNameError
-from ippo_ctrl.features import Features
+from ippo_ctrl.policy.features import Features
 from ippo_ctrl.robot import CollisionModel, RobotModel
-from ippo_ctrl.scene import START_Q
+from ippo_ctrl.scene.sampling import START_Q
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ is sent: only do that once the cause is known). A node missing or not enabled wi
 
 **Cycle** (the :class:`~ippo_ctrl.hardware.ControlLoop` order): :meth:`~CANBackend.read_state` waits at most
 ``tpdo_timeout_s`` [s] for the TPDO1 of every node answering the last SYNC; when all came it returns a fresh
-:class:`~ippo_ctrl.controller.RobotState`: ``q`` = counts / ``counts_per_rad`` [rad], ``qd`` the finite
+:class:`~ippo_ctrl.control.controller.RobotState`: ``q`` = counts / ``counts_per_rad`` [rad], ``qd`` the finite
 difference of the last two fresh states [rad/s] (0 on the first), ``t`` = SYNC number x ``sync_period_s`` [s]
 (the bus's own time base); otherwise the previous state again (same ``t``: stale). :meth:`~CANBackend.send`
 writes RPDO1 (0x0F + ``round(q * counts_per_rad)``) to every node, then one SYNC: the drives apply the targets
@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from ippo_ctrl.controller import JointCommand, RobotState
+from ippo_ctrl.control.controller import JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.hardware import cia402 as c
 from ippo_ctrl.hardware.backend import Backend, BackendHealth

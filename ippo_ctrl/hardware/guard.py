@@ -1,6 +1,6 @@
 """The continuity guard: the last check between the controller and the robot.
 
-:class:`Controller.step <ippo_ctrl.controller.Controller.step>` already guarantees its own commands; this
+:class:`Controller.step <ippo_ctrl.control.controller.Controller.step>` already guarantees its own commands; this
 guard checks what actually leaves the loop, against the last command sent (a controller reset or swapped
 between cycles, a bug in code between the controller and the backend). With the limits ``v`` [rad/s], ``a``
 [rad/s^2], ``j`` [rad/s^3], the joint range ``[lower, upper]`` [rad] and the period ``dt`` [s], a command
@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from ippo_ctrl.controller import JointCommand, RobotState
+from ippo_ctrl.control.controller import JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.robot.model import JointLimits
 

@@ -1,7 +1,7 @@
 """A simulated arm in PyBullet behind the :class:`Backend` interface, for closed-loop tests of the loop.
 
 The world is :class:`ippo_ctrl.sim.PyBulletSim` (robot, table, target marker, obstacle spheres) with one
-physics step of the control period (``SimConfig(time_step_s=dt_s)``, as :mod:`ippo_ctrl.closed_loop` runs
+physics step of the control period (``SimConfig(time_step_s=dt_s)``, as :mod:`ippo_ctrl.sim.closed_loop` runs
 it). :meth:`PyBulletBackend.send` sets the joint position targets (PyBullet's ``POSITION_CONTROL`` on
 ``command.q``, effort limits as forces, gains 1: each motor asks for the velocity that lands on the command
 in one step); :meth:`PyBulletBackend.read_state` steps the physics by one period and reads the joints (the
@@ -24,13 +24,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ippo_ctrl.controller import JointCommand, RobotState
+from ippo_ctrl.control.controller import JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError, IppoCtrlError
 from ippo_ctrl.hardware.backend import Backend, BackendHealth, brake_step
 from ippo_ctrl.hardware.errors import BackendError, ConnectionLostError
 from ippo_ctrl.robot.model import RobotModel
-from ippo_ctrl.scene import START_Q
-from ippo_ctrl.shapes import Sphere
+from ippo_ctrl.scene.sampling import START_Q
+from ippo_ctrl.scene.shapes import Sphere
 
 if TYPE_CHECKING:
     from ippo_ctrl.sim import PyBulletSim
@@ -41,7 +41,7 @@ class PyBulletBackend(Backend):
 
     Args:
         robot: The kinematic model whose URDF the simulation loads (the controller's ``robot``).
-        q0: Start joint positions [rad] (default :data:`ippo_ctrl.scene.START_Q`).
+        q0: Start joint positions [rad] (default :data:`ippo_ctrl.scene.sampling.START_Q`).
         dt_s: The control period = one physics step [s].
         solver_iterations: PyBullet constraint-solver iterations per step.
         stop_deceleration_rad_s2: Deceleration of the arm's own stop [rad/s^2].

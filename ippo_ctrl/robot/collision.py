@@ -35,7 +35,7 @@ import pinocchio as pin
 
 from ippo_ctrl.exceptions import InvalidInputError
 from ippo_ctrl.robot.model import CapsuleGeometry, RobotModel
-from ippo_ctrl.shapes import HalfSpace, Sphere
+from ippo_ctrl.scene.shapes import HalfSpace, Sphere
 
 #: The paper's five moving links, each with the link frames whose capsules belong to it.
 FEATURE_LINKS: dict[str, tuple[str, ...]] = {

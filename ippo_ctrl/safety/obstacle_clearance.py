@@ -10,7 +10,7 @@ from ippo_ctrl.robot.collision import NearSet
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.safety._pair_rows import DamperParams, damper_rows
 from ippo_ctrl.safety.constraint import Constraint
-from ippo_ctrl.shapes import Sphere
+from ippo_ctrl.scene.shapes import Sphere
 
 
 def obstacle_clearance(

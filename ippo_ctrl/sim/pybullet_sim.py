@@ -41,7 +41,7 @@ from ippo_ctrl import _validate
 from ippo_ctrl.exceptions import ConfigurationError, IppoCtrlError
 from ippo_ctrl.robot.collision import SELF_COLLISION_GROUPS, TABLE_EXEMPT_LINKS
 from ippo_ctrl.robot.model import RobotModel
-from ippo_ctrl.shapes import Sphere
+from ippo_ctrl.scene.shapes import Sphere
 
 #: Colours (RGBA) of the scenery.
 TARGET_RGBA = (0.1, 0.8, 0.1, 0.9)

@@ -1,0 +1,598 @@
+"""The Controller: a learned policy proposes, the model disposes (one 2 ms control cycle per ``step``).
+
+One cycle of :meth:`Controller.step`, in order:
+
+1. **Input checks.** The measured :class:`RobotState` must be finite, of shape (nq,), and within
+   ``tracking_tolerance_rad`` of the last command; the target must lie outside every obstacle's clearance.
+   A failure starts a controlled stop with the reason in ``diagnostics.reason``.
+2. **Policy** (at the rate it was trained at, 1 / ``env_kwargs["dt_s"]``: 20 Hz for the shipped envs): the
+   observation from :class:`~ippo_ctrl.policy.features.Features` at the last command, the deterministic action, and
+   the joint target exactly as ``ippo_ctrl.training.envs.reach`` maps it (``"delta"``: ``q + max_delta_rad a``;
+   ``"absolute"``: ``a`` approached at the speed limit; clipped to the joint range).
+3. **Smoothing**: one Ruckig cycle toward that target (:class:`~ippo_ctrl.control.smoothing.Smoother`), jerk-limited.
+   In ``"hybrid"`` mode, within ``hybrid_radius_m`` of the target (with hysteresis), and for the rest of the
+   reach once the policy has stalled (the TCP no ``stall_progress_m`` closer in ``stall_s``), a model-based
+   task term leads instead: the damped-least-squares joint velocity for the TCP velocity ``k (p_t - p_e)``,
+   reached through Ruckig's velocity interface (so it is jerk-limited before the filter sees it).
+4. **Safety filter**: the smoothed velocity is the QP's reference (:class:`~ippo_ctrl.safety.SafetyFilter`);
+   unchanged when it is already safe, else the closest safe velocity. When the task term leads and its
+   velocity is not safe, the task itself joins the QP's objective (``task_weight``), so that the joints the
+   TCP position leaves free can carry the TCP around the constraint that blocks the direct way.
+5. **Final guard**: the outgoing command is checked against every limit (position, velocity, acceleration,
+   jerk from the previous command) and every clearance; a failure brakes.
+
+The controlled stop is Ruckig braking to rest at the acceleration and jerk limits; once at rest the status is
+``"stopped"`` and stays so until :meth:`Controller.resume` (or :meth:`Controller.reset`). The controller
+integrates its own command (``q, qd, qdd``); the measured state is checked against it, not fed back, as a
+position-streaming interface (``servoj``) expects.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from ippo_ctrl import _validate
+from ippo_ctrl.control.smoothing import Smoother
+from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError, IppoCtrlError
+from ippo_ctrl.policy.features import BASE_NAMES, GEOMETRY_VALUES, OBSTACLE_FEATURES, Features, values_per_obstacle
+from ippo_ctrl.policy.policy import Policy
+from ippo_ctrl.robot.collision import CollisionModel
+from ippo_ctrl.robot.model import JointLimits, RobotModel
+from ippo_ctrl.safety import MotionState, SafetyConfig, SafetyFilter, TaskTerm
+from ippo_ctrl.safety._kernels import advance, max_abs_diff, within_limits
+from ippo_ctrl.scene.sampling import START_Q
+from ippo_ctrl.scene.shapes import Sphere
+
+MODES = ("policy", "hybrid")
+STATUSES = ("ok", "limited", "stopping", "stopped", "fault")
+#: Relative slack of the final guard's limit checks (floating-point rounding only).
+GUARD_RTOL = 1e-9
+#: In hybrid mode the task term, once leading, hands back to the policy beyond this many hybrid radii.
+HYBRID_EXIT_FACTOR = 2.0
+
+
+class RobotState(NamedTuple):
+    """The measured robot state.
+
+    Attributes:
+        q: Joint positions [rad], shape (nq,).
+        qd: Joint velocities [rad/s], shape (nq,).
+        t: Time stamp [s].
+    """
+
+    q: Any
+    qd: Any
+    t: float = 0.0
+
+
+class Diagnostics(NamedTuple):
+    """What happened in one cycle.
+
+    Attributes:
+        min_clearance_m: Smallest signed distance over all pairs at the outgoing command [m] (``inf`` unknown).
+        active: Labels of the binding constraints (``"position"``, ``"obstacle"``, ``"table"``, ...).
+        solve_time_s: QP solve time [s] (0 when none was needed).
+        reason: Why the controller is stopping or stopped ('' when running).
+        policy_queried: Whether the policy ran in this cycle.
+    """
+
+    min_clearance_m: float
+    active: tuple[str, ...]
+    solve_time_s: float
+    reason: str
+    policy_queried: bool
+
+
+class JointCommand(NamedTuple):
+    """The command for one cycle.
+
+    Attributes:
+        q: Joint positions [rad], shape (nq,).
+        qd: Joint velocities [rad/s], shape (nq,).
+        qdd: Joint accelerations [rad/s^2], shape (nq,).
+        status: ``"ok"`` (the smoothed policy command, unchanged), ``"limited"`` (changed by the filter),
+            ``"stopping"`` (controlled stop under way), ``"stopped"`` (at rest) or ``"fault"`` (the stop
+            itself failed the final guard).
+        diagnostics: See :class:`Diagnostics`.
+    """
+
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    status: str
+    diagnostics: Diagnostics
+
+
+def _next(cmd: MotionState, x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(q, qd, qdd)`` of the cycle that runs at the velocity ``x`` [rad/s] from the command ``cmd``."""
+    q, qdd = advance(cmd.q, cmd.qd, x, dt)
+    return q, x, qdd
+
+
+def _check_number(value: object, name: str, low: float = 0.0, high: float = math.inf, open_low: bool = True) -> None:
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    ok = ok and (value > low if open_low else value >= low) and value <= high
+    if not ok:
+        bound = f"in ({low}, {high}]" if open_low else f"in [{low}, {high}]"
+        raise ConfigurationError(f"ControllerConfig.{name} must be a finite number {bound}. Got: {value!r}")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Configuration of :class:`Controller`.
+
+    Attributes:
+        control_rate_hz: Control rate [Hz]; 500 (the UR e-Series servo rate). ``safety.dt_s`` must match.
+        policy_rate_hz: Policy rate [Hz]; ``None`` takes the rate the policy was trained at
+            (1 / ``env_kwargs["dt_s"]``, 20 Hz by default). ``control_rate_hz / policy_rate_hz`` must be whole.
+        mode: ``"policy"`` (the paper's setting) or ``"hybrid"`` (differential IK near the target).
+        velocity_scale, acceleration_scale, jerk_scale: Fractions (0, 1] of the robot's limits to enforce.
+        safety: Clearances [m], influence distance [m], margins and QP solver (:class:`SafetyConfig`).
+        tracking_tolerance_rad: Largest gap between the measured position and the last command [rad].
+        hybrid_radius_m: The task term takes over within this TCP distance to the target [m] and keeps the lead
+            until the TCP is ``HYBRID_EXIT_FACTOR`` times as far (hysteresis: no chattering at the boundary
+            where the policy and the task term disagree).
+        task_gain_per_s: Desired TCP velocity ``v = k (p_t - p_e)`` [1/s] of the task term.
+        task_speed_m_s: Cap on that velocity [m/s]; 0.25, the default tool speed of UR's ``movel``. With the
+            0.1 m/s used before, the reaches that slide along an obstacle took 10.7-10.9 s (two of the 200
+            closed-loop scenes).
+        task_damping: Damping ``lambda`` of the task term's least squares [m] (robust near singularities).
+        task_weight: Weight [(s/m)^2] of the task in the safety filter's objective when the task's own joint
+            velocity is blocked (against 1 [(s/rad)^2] on the distance to that velocity): high, so that the
+            filter trades the task's least-squares joint motion for any safe one that still moves the TCP
+            toward the target; 0: the plain projection of the task's joint velocity.
+        stall_s: Hybrid mode: when the TCP has not come ``stall_progress_m`` closer to the target for this
+            long [s], the policy has stalled (typically held by the safety filter in front of an obstacle)
+            and the task term leads for the rest of the reach, wherever the TCP is; ``None``: never.
+        stall_progress_m: The progress [m] that counts as not stalled.
+        far_distance_m: The ``d_obs`` value given to the policy for obstacle slots left empty [m] (with the
+            ``"geometry"`` obstacle features, such a slot's obstacle sits this far above the TCP and the arm).
+    """
+
+    control_rate_hz: float = 500.0
+    policy_rate_hz: float | None = None
+    mode: str = "policy"
+    velocity_scale: float = 1.0
+    acceleration_scale: float = 1.0
+    jerk_scale: float = 1.0
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    tracking_tolerance_rad: float = 0.05
+    hybrid_radius_m: float = 0.05
+    task_gain_per_s: float = 5.0
+    task_speed_m_s: float = 0.25
+    task_damping: float = 0.02
+    task_weight: float = 100.0
+    stall_s: float | None = 1.0
+    stall_progress_m: float = 0.005
+    far_distance_m: float = 1.0
+
+    def __post_init__(self) -> None:
+        _check_number(self.control_rate_hz, "control_rate_hz")
+        if self.policy_rate_hz is not None:
+            _check_number(self.policy_rate_hz, "policy_rate_hz", high=self.control_rate_hz)
+        if self.mode not in MODES:
+            raise ConfigurationError(f"ControllerConfig.mode must be one of {', '.join(MODES)}. Got: {self.mode!r}")
+        for name in ("velocity_scale", "acceleration_scale", "jerk_scale"):
+            _check_number(getattr(self, name), name, high=1.0)
+        for name in ("tracking_tolerance_rad", "hybrid_radius_m", "task_gain_per_s", "task_speed_m_s"):
+            _check_number(getattr(self, name), name)
+        _check_number(self.task_damping, "task_damping")
+        _check_number(self.task_weight, "task_weight", open_low=False)
+        if self.stall_s is not None:
+            _check_number(self.stall_s, "stall_s")
+        _check_number(self.stall_progress_m, "stall_progress_m")
+        _check_number(self.far_distance_m, "far_distance_m")
+        if not isinstance(self.safety, SafetyConfig):
+            raise ConfigurationError(f"ControllerConfig.safety must be a SafetyConfig. Got: {self.safety!r}")
+        if abs(self.safety.dt_s * self.control_rate_hz - 1.0) > 1e-9:
+            raise ConfigurationError(
+                f"ControllerConfig.safety.dt_s must be 1 / control_rate_hz = {1 / self.control_rate_hz} s. "
+                f"Got: {self.safety.dt_s}"
+            )
+
+
+class Controller:
+    """A policy behind the safety filter and the smoother.
+
+    Args:
+        policy: The deployable policy (:class:`~ippo_ctrl.policy.policy.Policy`); any policy, even a random one.
+        robot: The kinematic model (default: the robot the policy was trained on, ``env_kwargs["robot"]``, else
+            ``"ur5e"``); its TCP is the end-effector of the policy's observation.
+        config: See :class:`ControllerConfig`; inconsistent settings raise :class:`ConfigurationError` here.
+
+    Raises at construction, never in :meth:`step`: bad input there becomes a controlled stop. The one
+    exception is the very first :meth:`step`, which raises :class:`InvalidInputError` on a non-finite or
+    wrongly shaped state because there is no motion yet to stop.
+    """
+
+    def __init__(self, policy: Policy, robot: RobotModel | None = None, config: ControllerConfig | None = None) -> None:
+        self.config = config = ControllerConfig() if config is None else config
+        if not isinstance(config, ControllerConfig):
+            raise ConfigurationError(f"config must be a ControllerConfig. Got: {type(config).__name__}")
+        if robot is None:
+            robot = RobotModel.from_name(str(policy.env_kwargs.get("robot", "ur5e")))
+        self.robot = robot
+        self.policy = policy
+        nq = robot.nq
+        if policy.action_size != nq:
+            raise ConfigurationError(f"policy action_size must be {nq} (one per joint). Got: {policy.action_size}")
+        kwargs = policy.env_kwargs
+        self._obstacle_features = str(kwargs.get("obstacle_features", "distance"))
+        if self._obstacle_features not in OBSTACLE_FEATURES:
+            raise ConfigurationError(
+                f"policy obstacle_features must be one of {', '.join(OBSTACLE_FEATURES)}. "
+                f"Got: {self._obstacle_features!r}"
+            )
+        per_obstacle = values_per_obstacle(self._obstacle_features)
+        extra = policy.observation_size - len(BASE_NAMES)
+        if extra < 0 or extra % per_obstacle:
+            raise ConfigurationError(
+                f"policy observation_size must be {len(BASE_NAMES)} + {per_obstacle} per obstacle "
+                f"(obstacle_features {self._obstacle_features!r}). Got: {policy.observation_size}"
+            )
+        self._obstacle_slots = extra // per_obstacle
+        self._action_mode = policy.action_mode
+        if self._action_mode not in ("delta", "absolute"):
+            raise ConfigurationError(f"policy action_mode must be delta or absolute. Got: {self._action_mode!r}")
+        policy_dt = float(kwargs.get("dt_s", 0.05))
+        policy_rate = config.policy_rate_hz if config.policy_rate_hz is not None else 1.0 / policy_dt
+        ratio = config.control_rate_hz / policy_rate
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ConfigurationError(
+                "control_rate_hz / policy_rate_hz must be a whole number. "
+                f"Got: {config.control_rate_hz} / {policy_rate}"
+            )
+        self.policy_period = round(ratio)  # control cycles per policy query
+        self._policy_dt = policy_dt
+        self._max_delta = float(kwargs.get("max_delta_rad", 0.1))
+        bound = 1.0 if self._action_mode == "delta" else float(kwargs.get("a_max_rad", 3.14))
+        self._a_low = np.asarray(policy.meta.get("action_low", [-bound] * nq), dtype=float)
+        self._a_high = np.asarray(policy.meta.get("action_high", [bound] * nq), dtype=float)
+
+        base = robot.limits
+        self.limits = JointLimits(
+            lower=base.lower.copy(),
+            upper=base.upper.copy(),
+            velocity=base.velocity * config.velocity_scale,
+            acceleration=base.acceleration * config.acceleration_scale,
+            jerk=base.jerk * config.jerk_scale,
+            effort=base.effort.copy(),
+        )
+        self.dt_s = 1.0 / config.control_rate_hz
+        margin = config.safety.position_margin_rad
+        self._q_low = self.limits.lower + margin
+        self._q_high = self.limits.upper - margin
+        self.collision = CollisionModel(robot)
+        self.features = Features(robot, self.collision if self._obstacle_slots > 0 else None, self._obstacle_features)
+        self.safety_filter = SafetyFilter(robot, self.collision, self.limits, config.safety)
+        self.smoother = Smoother(self.limits, self.dt_s)
+        self._tcp_id = robot.model.getFrameId(robot.tcp_frame)
+        # The final guard's limits with their rounding slack, precomputed for the hot path.
+        tol = 1 + GUARD_RTOL
+        self._guard_v, self._guard_a = self.limits.velocity * tol, self.limits.acceleration * tol
+        self._guard_j = self.limits.jerk * self.dt_s * tol + 1e-12
+        self._target: np.ndarray | None = None
+        self._scene_issue = self._scene_problem()
+        self.reset()
+
+    @classmethod
+    def from_pretrained(
+        cls, name: str, robot: RobotModel | None = None, config: ControllerConfig | None = None
+    ) -> Controller:
+        """A controller around a policy shipped in ``policies/<name>/`` (``ur5e_reach``, ``ur5e_reach_obstacles``)."""
+        return cls(Policy.from_pretrained(name), robot, config)
+
+    # -- scene -----------------------------------------------------------------------------------------------
+
+    @property
+    def target(self) -> np.ndarray | None:
+        """The target [m] in the base frame, or ``None`` before :meth:`set_target`."""
+        return None if self._target is None else self._target.copy()
+
+    def set_target(self, xyz: object) -> None:
+        """Set the TCP target [m], shape (3,), in the base frame. Raises :class:`InvalidInputError` if malformed.
+
+        A target that moves by more than ``hybrid_radius_m`` starts a new reach (the policy leads again in
+        hybrid mode); a smaller move, such as a tracked target updated every cycle, continues the current one.
+        """
+        target = _validate.vector(xyz, 3, "target").copy()
+        jump = math.inf if self._target is None else float(np.linalg.norm(target - self._target))
+        self._target = target
+        self._scene_issue = self._scene_problem()
+        self._prepared = None
+        if jump > self.config.hybrid_radius_m:
+            self._forget_progress()
+
+    def set_obstacles(self, obstacles: Sequence[Sphere]) -> None:
+        """Replace the obstacle spheres (centres [m], radii [m], velocities [m/s]); any time."""
+        obstacles = tuple(obstacles)
+        for i, obs in enumerate(obstacles):
+            if not isinstance(obs, Sphere):
+                raise InvalidInputError(f"obstacles[{i}] must be a Sphere. Got: {type(obs).__name__}")
+        self.collision.set_obstacles(obstacles)
+        self._scene_issue = self._scene_problem()
+        self._prepared = None
+
+    # -- run state --------------------------------------------------------------------------------------------
+
+    def warm_up(self) -> float:
+        """Compile (or load from numba's disk cache) every kernel the cycle uses, before a real-time loop starts.
+
+        The first use of the safety filter's compiled kernels takes seconds on a fresh install (about 0.3 s
+        once cached), far over a 2 ms cycle. This runs the filter, its fallback, the brake and the final
+        guard's checks on a throwaway obstacle next to the start pose; the controller's own state, target
+        and obstacles are untouched. Returns the time it took [s].
+        """
+        start = time.perf_counter()
+        robot = self.robot
+        q = np.clip(np.array(START_Q, dtype=float), self.limits.lower, self.limits.upper)
+        tcp = robot.tcp_position(q)
+        scratch = CollisionModel(robot, [Sphere(tcp + np.array([0.0, 0.0, 0.06]), 0.02, np.array([0.0, 0.0, -0.3]))])
+        safety = SafetyFilter(robot, scratch, self.limits, self.config.safety)
+        moving = MotionState(q, np.full(robot.nq, 0.05), np.full(robot.nq, 0.5))
+        safety.filter(moving, np.full(robot.nq, 3.0))  # binds: QP, and the soft-lead fallback if infeasible
+        safety.stack(moving, relaxed=True)
+        safety.brake(moving, np.zeros(robot.nq))
+        self._guard(moving, moving, check_clearance=True)
+        self.collision.min_distance(q)
+        return time.perf_counter() - start
+
+    def reset(self) -> None:
+        """Forget the last command: the next :meth:`step` starts from the state it is given."""
+        self._cmd: MotionState | None = None
+        self._q_target: np.ndarray | None = None
+        self._cycle = 0
+        self._stop_reason = ""
+        # The next policy query's observation, computed at the end of the cycle before it from the command
+        # that cycle sent (what the query would compute), so that a query cycle only runs the policy.
+        self._prepared: tuple[MotionState, np.ndarray] | None = None
+        self._forget_progress()
+
+    def _forget_progress(self) -> None:
+        """Hybrid mode: a new reach (new target, or reset); the policy leads again."""
+        self._task_leads = False  # whether the task term has the lead
+        self._stalled = False  # whether the policy stalled on this reach (the task term then leads to the end)
+        self._best_error_m = math.inf  # the smallest TCP error so far, and the cycle that set it
+        self._best_cycle = 0
+
+    def request_stop(self, reason: str) -> None:
+        """Start a controlled stop from the next :meth:`step` (an operator, a watchdog, a loop that saw a fault).
+
+        The arm brakes jerk-limited to rest exactly as for the controller's own stops (status ``"stopping"``,
+        then ``"stopped"``) with ``reason`` in ``diagnostics.reason``; a stop already under way keeps its reason.
+        """
+        if not self._stop_reason:
+            self._stop_reason = str(reason) or "stop requested"
+
+    def resume(self) -> None:
+        """Leave a completed stop (status ``"stopped"``); the next cycle checks everything again."""
+        if self._stop_reason and self._cmd is not None and not np.any(self._cmd.qd) and not np.any(self._cmd.qdd):
+            self._stop_reason = ""
+            self._q_target = None
+
+    @property
+    def stop_reason(self) -> str:
+        """Why the controller is stopping or stopped ('' when running)."""
+        return self._stop_reason
+
+    # -- the cycle --------------------------------------------------------------------------------------------
+
+    def step(self, state: RobotState) -> JointCommand:
+        """One control cycle: the command for the next ``1 / control_rate_hz`` seconds (see the module docs)."""
+        nq = self.robot.nq
+        problem = ""
+        try:
+            q = _validate.vector(state.q, nq, "state.q")
+            _validate.vector(state.qd, nq, "state.qd")
+            if not math.isfinite(float(state.t)):
+                raise InvalidInputError(f"state.t must be finite. Got: {state.t!r}")
+        except (InvalidInputError, AttributeError, TypeError, ValueError) as exc:
+            if self._cmd is None:
+                raise InvalidInputError(f"the first state must be valid: {exc}") from exc
+            problem = f"bad state: {exc}"
+        if self._cmd is None:
+            qd0 = np.asarray(state.qd, dtype=float).copy()
+            self._cmd = MotionState(q.copy(), qd0, np.zeros(nq))
+        cmd = self._cmd
+        if not problem:
+            gap = max_abs_diff(q, cmd.q)
+            if gap > self.config.tracking_tolerance_rad:
+                problem = (
+                    f"state is {gap:.4g} rad from the last command "
+                    f"(expected <= {self.config.tracking_tolerance_rad} rad)"
+                )
+        if not problem and not self._stop_reason:
+            problem = self._scene_issue
+        if problem and not self._stop_reason:
+            self._stop_reason = problem
+        if self._stop_reason:
+            return self._brake(cmd, ())
+        try:
+            return self._run(cmd)
+        except IppoCtrlError as exc:  # Ruckig, malformed policy output, ...: never escape the loop
+            self._stop_reason = f"{type(exc).__name__}: {exc}"
+            return self._brake(cmd, ())
+
+    def _scene_problem(self) -> str:
+        if self._target is None:
+            return "no target: call set_target(xyz) first"
+        clearance = self.config.safety.obstacle_clearance_m
+        for k, obs in enumerate(self.collision.obstacles):
+            gap = float(np.linalg.norm(self._target - obs.center)) - obs.radius
+            if gap < clearance:
+                return f"target is {gap:.4g} m from obstacle {k}'s surface (expected >= {clearance} m)"
+        return ""
+
+    def _run(self, cmd: MotionState) -> JointCommand:
+        cfg = self.config
+        queried = self._cycle % self.policy_period == 0 or self._q_target is None
+        if queried:
+            prepared = self._prepared
+            obs = prepared[1] if prepared is not None and prepared[0] is cmd else self._observation(cmd.q)
+            action = self.policy.act(obs)
+            if not math.isfinite(sum(action.tolist())):
+                self._stop_reason = f"policy output is not finite: {action.tolist()}"
+                return self._brake(cmd, ())
+            self._q_target = self._joint_target(cmd.q, action)
+        self._cycle += 1
+        smoothed, task = None, None
+        if cfg.mode == "hybrid" and self._target is not None:
+            self.robot.forward(cmd.q)
+            error = self._target - self.robot.tcp_position_now()
+            distance = float(np.linalg.norm(error))
+            radius = cfg.hybrid_radius_m * (HYBRID_EXIT_FACTOR if self._task_leads else 1.0)
+            if distance < self._best_error_m - cfg.stall_progress_m:
+                self._best_error_m, self._best_cycle = distance, self._cycle
+            elif cfg.stall_s is not None and (self._cycle - self._best_cycle) * self.dt_s >= cfg.stall_s:
+                self._stalled = True
+            self._task_leads = self._stalled or distance < radius
+            if self._task_leads:
+                task = self._task_term(cmd.q, error)
+                smoothed = self.smoother.track(cmd, self._task_velocity(task))
+        if smoothed is None:
+            smoothed = self.smoother.step(cmd, self._q_target)
+        fallback = task if task is not None and cfg.task_weight > 0 else None
+        result = self.safety_filter.filter(cmd, smoothed.qd, fallback_task=fallback)
+        if result.intrusion:
+            self._stop_reason = result.intrusion
+            return self._brake(cmd, ())
+        if result.status == "ok":
+            out, status = smoothed, "ok"
+        elif result.status == "limited" and result.x is not None:
+            x = result.x
+            out = MotionState(*_next(cmd, x, self.dt_s))
+            status = "limited" if result.active else "ok"
+        else:
+            self._stop_reason = f"safety QP {result.status}: {result.message}"
+            return self._brake(cmd, result.active)
+        failure, clearance = self._guard(out, cmd, check_clearance=True)
+        if failure:
+            self._stop_reason = f"final guard: {failure}"
+            return self._brake(cmd, result.active)
+        self._cmd = out
+        # Spread a query's work over two cycles: the observation now (set_target, set_obstacles and reset
+        # drop it), the policy next cycle.
+        self._prepared = (out, self._observation(out.q)) if self._cycle % self.policy_period == 0 else None
+        diag = Diagnostics(clearance, result.active, result.solve_time_s, "", queried)
+        return JointCommand(out.q, out.qd, out.qdd, status, diag)
+
+    def _task_term(self, q: np.ndarray, error: np.ndarray) -> TaskTerm:
+        """The hybrid mode's task: the TCP velocity ``v = k (p_t - p_e)`` [m/s] capped at ``task_speed_m_s``,
+        with the TCP Jacobian at ``q`` and the weight ``task_weight``."""
+        cfg = self.config
+        v = cfg.task_gain_per_s * error
+        speed = float(np.linalg.norm(v))
+        if speed > cfg.task_speed_m_s:
+            v *= cfg.task_speed_m_s / speed
+        return TaskTerm(self.robot.frame_jacobian(q, self.robot.tcp_frame)[:3], v, cfg.task_weight)
+
+    def _task_velocity(self, task: TaskTerm) -> np.ndarray:
+        """The task's joint velocity [rad/s] by damped least squares:
+        ``x = argmin |J x - v|^2 + lambda^2 |x|^2 = J^T (J J^T + lambda^2 I)^-1 v``. When the safety filter
+        finds it blocked, the filter keeps the task instead (``fallback_task``), using the joints the TCP
+        position leaves free."""
+        jac = task.jacobian
+        damping = self.config.task_damping**2 * np.eye(3)
+        return jac.T @ np.linalg.solve(jac @ jac.T + damping, task.velocity)
+
+    def _observation(self, q: np.ndarray) -> np.ndarray:
+        obs = self.features(q, self._target)
+        slots = self._obstacle_slots
+        if slots == 0:
+            return obs
+        nb = len(BASE_NAMES)
+        n = len(self.collision.obstacles)
+        base, d_obs = obs[:nb], obs[nb : nb + n]
+        # More obstacles than the policy was trained with: it sees the nearest; fewer: the rest are far away.
+        order = np.argsort(d_obs, kind="stable")[:slots]
+        far = self.config.far_distance_m
+        d = np.full(slots, far)
+        d[: order.shape[0]] = d_obs[order]
+        if self._obstacle_features == "distance":
+            return np.concatenate([base, d])
+        geometry = np.zeros((slots, GEOMETRY_VALUES))  # "gradient": an empty slot's distance does not change
+        if self._obstacle_features == "geometry":
+            geometry[:, 2] = geometry[:, 5] = far  # an empty slot: an obstacle far above the arm and the TCP
+        geometry[: order.shape[0]] = obs[nb + n :].reshape(n, GEOMETRY_VALUES)[order]
+        return np.concatenate([base, d, geometry.ravel()])
+
+    def _joint_target(self, q: np.ndarray, action: np.ndarray) -> np.ndarray:
+        """The joint target [rad] of an action, as ``ippo_ctrl.training.envs.reach.UR5eReachEnv.step`` computes it."""
+        a = np.minimum(np.maximum(action, self._a_low), self._a_high)
+        if self._action_mode == "delta":
+            dq = self._max_delta * a
+        else:
+            step_limit = self.robot.limits.velocity * self._policy_dt
+            dq = np.minimum(np.maximum(a - q, -step_limit), step_limit)
+        return np.minimum(np.maximum(q + dq, self._q_low), self._q_high)
+
+    def _brake(self, cmd: MotionState, active: tuple[str, ...]) -> JointCommand:
+        """One cycle of the controlled stop from the last command (status stopping, stopped or fault)."""
+        reason = self._stop_reason
+        if not np.any(np.abs(cmd.qd) > 1e-9) and not np.any(np.abs(cmd.qdd) > 1e-9):
+            out = MotionState(cmd.q, np.zeros_like(cmd.qd), np.zeros_like(cmd.qdd))
+            status = "stopped"
+        else:
+            try:
+                out = self.smoother.stop(cmd)
+                status = "stopping"
+            except IppoCtrlError as exc:
+                out, status, reason = cmd, "fault", f"{reason}; the brake failed: {exc}"
+            else:
+                # Brake like the smoother, but steer clear of obstacles as far as the limits allow.
+                result = self.safety_filter.brake(cmd, out.qd)
+                if result.status == "limited" and result.x is not None:
+                    x = result.x
+                    out = MotionState(*_next(cmd, x, self.dt_s))
+                    active = result.active
+        failure, clearance = self._guard(out, cmd, check_clearance=False)
+        if failure:
+            status, reason = "fault", f"{reason}; the brake fails the final guard: {failure}"
+        self._cmd = out
+        diag = Diagnostics(clearance, active, 0.0, reason, False)
+        return JointCommand(out.q, out.qd, out.qdd, status, diag)
+
+    def _guard(self, out: MotionState, prev: MotionState, check_clearance: bool) -> tuple[str, float]:
+        """Check ``out`` against every limit (and clearance); returns (failure or '', min clearance [m])."""
+        lim = self.limits
+        q, qd, qdd = out
+        # One compiled pass for the common case (NaN fails every comparison); the reason only on a failure.
+        if not within_limits(q, qd, qdd, prev.qdd, lim.lower, lim.upper, self._guard_v, self._guard_a, self._guard_j):
+            return self._limit_failure(out, prev), math.nan
+        clearance = self.collision.min_distance(q)
+        if check_clearance:
+            problem = self._clearance_problem(q, clearance)
+            if problem:
+                return problem, clearance
+        return "", clearance
+
+    def _limit_failure(self, out: MotionState, prev: MotionState) -> str:
+        """Which limit ``out`` breaks (:meth:`_guard` found one)."""
+        lim = self.limits
+        q, qd, qdd = out
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.all(np.isfinite(qdd))):
+            return "non-finite command"
+        if np.any(q < lim.lower) or np.any(q > lim.upper):
+            return f"position outside the joint range: {q.tolist()}"
+        if np.any(np.abs(qd) > self._guard_v):
+            return f"velocity over the limit: {qd.tolist()}"
+        if np.any(np.abs(qdd) > self._guard_a):
+            return f"acceleration over the limit: {qdd.tolist()}"
+        return f"jerk over the limit: {((qdd - prev.qdd) / self.dt_s).tolist()}"
+
+    def _clearance_problem(self, q: np.ndarray, nearest: float) -> str:
+        s = self.config.safety
+        if nearest >= max(s.obstacle_clearance_m, s.table_clearance_m, s.self_clearance_m):
+            return ""
+        _, near = self.collision.near_pairs(q, s.influence_m)
+        need = {"obstacle": s.obstacle_clearance_m, "table": s.table_clearance_m, "self": s.self_clearance_m}
+        for pair in near:
+            if pair.distance < need[pair.info.kind]:
+                return f"{pair.info.capsule}-{pair.info.other} at {pair.distance:.4g} m (< {need[pair.info.kind]} m)"
+        return ""

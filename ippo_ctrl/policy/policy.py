@@ -1,0 +1,189 @@
+"""The deployable policy: a trained actor in numpy, deterministic, for one observation at a time.
+
+It imports neither torch nor a simulator, so the Controller can load it on a robot PC. A policy folder
+(``policies/<name>/`` or a training run's ``policy/``) holds ``weights.npz`` (layers, observation statistics,
+log-std) and ``config.json`` (sizes, action bounds, the env and training config).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from ippo_ctrl import _validate
+from ippo_ctrl._resources import data_dir
+from ippo_ctrl.exceptions import DataFileError, UnknownNameError
+
+if TYPE_CHECKING:
+    from ippo_ctrl.policy.clearance import ClearanceLayer
+
+FORMAT_VERSION = 1
+
+
+class Policy:
+    """A trained actor: ``act(obs)`` returns the mean action ``a_max tanh(f(normalise(obs)))``, passed through
+    its :class:`~ippo_ctrl.policy.clearance.ClearanceLayer` when it was trained with one (``clearance_layer``
+    in ``config.json``).
+
+    Args:
+        weights: ``w0, b0, ..., obs_mean, obs_var, log_std`` as in ``weights.npz``.
+        meta: The contents of ``config.json``.
+    """
+
+    def __init__(self, weights: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+        try:
+            layers = int(meta["layers"])
+            self._w = [np.ascontiguousarray(weights[f"w{i}"], dtype=np.float64) for i in range(layers)]
+            self._b = [np.asarray(weights[f"b{i}"], dtype=np.float64) for i in range(layers)]
+            self._mean = np.asarray(weights["obs_mean"], dtype=np.float64)
+            self._var = np.asarray(weights["obs_var"], dtype=np.float64)
+            self._log_std = np.asarray(weights.get("log_std", np.zeros(int(meta["action_size"]))), dtype=np.float64)
+            self._inv_std = 1.0 / np.sqrt(self._var + meta["obs_epsilon"])
+            self.observation_size = int(meta["observation_size"])
+            self.action_size = int(meta["action_size"])
+            self.action_max = float(meta["action_max"])
+            clip = meta.get("obs_clip")
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DataFileError(f"policy files are incomplete or malformed: {exc!r}") from exc
+        self._clip = 1e12 if clip is None else float(clip)  # "no clip": bounds far beyond any observation
+        self.clearance_layer = _clearance_layer(meta.get("clearance_layer"))
+        self.meta = meta
+        self.env_id: str = meta.get("env_id", "")
+        self.env_kwargs: dict[str, Any] = dict(meta.get("env_kwargs", {}))
+        if self._w[0].shape[1] != self.observation_size or self._w[-1].shape[0] != self.action_size:
+            raise DataFileError(
+                f"policy weights do not match its sizes: first layer {self._w[0].shape}, last {self._w[-1].shape}, "
+                f"observation_size {self.observation_size}, action_size {self.action_size}"
+            )
+        # Inference form: the normalisation (x - mean) / std folds into the first layer, the clip at +-clip
+        # standard deviations becomes a clip of x itself, and the layers run in float32 (half the memory
+        # traffic of a 256 x 256 matrix-vector product, which dominates).
+        std = 1.0 / self._inv_std
+        self._lo = self._mean - self._clip * std
+        self._hi = self._mean + self._clip * std
+        w0 = self._w[0] * self._inv_std[None, :]
+        b0 = self._b[0] - w0 @ self._mean
+        self._fw = [w0.astype(np.float32), *(w.astype(np.float32) for w in self._w[1:])]
+        self._fb = [b0.astype(np.float32), *(b.astype(np.float32) for b in self._b[1:])]
+
+    @classmethod
+    def random(
+        cls,
+        observation_size: int = 19,
+        hidden: tuple[int, ...] = (256, 256),
+        seed: int = 0,
+        scale: float = 1.0,
+        env_kwargs: dict[str, Any] | None = None,
+    ) -> Policy:
+        """An untrained policy with seeded random weights (for testing a safety layer that must hold for any
+        policy): each layer ``N(0, scale^2 / fan_in)``, biases ``N(0, (0.1 scale)^2)``, no normalisation."""
+        rng = np.random.default_rng(seed)
+        sizes = [observation_size, *hidden, 6]
+        weights: dict[str, np.ndarray] = {}
+        for i in range(len(sizes) - 1):
+            weights[f"w{i}"] = scale * rng.normal(size=(sizes[i + 1], sizes[i])) / np.sqrt(sizes[i])
+            weights[f"b{i}"] = 0.1 * scale * rng.normal(size=sizes[i + 1])
+        weights.update(obs_mean=np.zeros(observation_size), obs_var=np.ones(observation_size), log_std=np.zeros(6))
+        meta = {
+            "format": FORMAT_VERSION,
+            "env_id": "ippo_ctrl/UR5eReachObstacles-v0" if observation_size > 16 else "ippo_ctrl/UR5eReach-v0",
+            "env_kwargs": dict(env_kwargs or {}),
+            "observation_size": observation_size,
+            "action_size": 6,
+            "action_max": 1.0,
+            "obs_clip": 10.0,
+            "obs_epsilon": 1e-8,
+            "layers": len(sizes) - 1,
+        }
+        return cls(weights, meta)
+
+    def weights(self) -> dict[str, np.ndarray]:
+        """The arrays of ``weights.npz`` (float64 copies): ``w0, b0, ..., obs_mean, obs_var, log_std``."""
+        arrays = {f"w{i}": w for i, w in enumerate(self._w)} | {f"b{i}": b for i, b in enumerate(self._b)}
+        arrays.update(obs_mean=self._mean, obs_var=self._var, log_std=self._log_std)
+        return {name: array.copy() for name, array in arrays.items()}
+
+    def save(self, folder: str | Path) -> Path:
+        """Write ``weights.npz`` and ``config.json`` to ``folder`` (what :meth:`load` reads)."""
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        np.savez(folder / "weights.npz", **self.weights())
+        (folder / "config.json").write_text(json.dumps(self.meta, indent=2) + "\n")
+        return folder
+
+    @classmethod
+    def load(cls, folder: str | Path) -> Policy:
+        """Load ``folder/weights.npz`` and ``folder/config.json``."""
+        folder = Path(folder)
+        try:
+            meta = json.loads((folder / "config.json").read_text())
+            with np.load(folder / "weights.npz") as data:
+                weights = {k: data[k] for k in data.files}
+        except (OSError, ValueError) as exc:
+            raise DataFileError(f"cannot load a policy from {folder}: {exc}") from exc
+        if meta.get("format") != FORMAT_VERSION:
+            raise DataFileError(f"policy format must be {FORMAT_VERSION}. Got: {meta.get('format')!r} in {folder}")
+        return cls(weights, meta)
+
+    @classmethod
+    def from_pretrained(cls, name: str) -> Policy:
+        """A policy shipped in ``policies/<name>/`` (``ur5e_reach``, ``ur5e_reach_obstacles``)."""
+        root = data_dir("policies")
+        shipped = sorted(p.name for p in root.iterdir() if (p / "config.json").is_file())
+        if name not in shipped:
+            raise UnknownNameError(f"unknown policy {name!r}. Expected one of: {', '.join(shipped) or '(none)'}")
+        return cls.load(root / name)
+
+    @property
+    def action_mode(self) -> str:
+        """``"delta"`` (joint increments [rad]) or ``"absolute"`` (joint targets [rad])."""
+        return str(self.env_kwargs.get("action_mode", "delta"))
+
+    def act(self, obs: object) -> np.ndarray:
+        """The deterministic action for one observation of shape (observation_size,); shape (action_size,).
+        A policy with a clearance layer returns the network's action after the layer (see the class doc)."""
+        x = _validate.vector(obs, self.observation_size, "observation")
+        action = self._network(x)
+        return action if self.clearance_layer is None else self.clearance_layer.apply(x, action)
+
+    def act_network(self, obs: object) -> np.ndarray:
+        """:meth:`act` without the clearance layer (the network's own action; :meth:`act` itself for a policy
+        without one)."""
+        return self._network(_validate.vector(obs, self.observation_size, "observation"))
+
+    def _network(self, x: np.ndarray) -> np.ndarray:
+        """The network's mean action for a checked observation ``x`` (float32 inside, float64 out)."""
+        h = np.minimum(np.maximum(x, self._lo), self._hi).astype(np.float32)
+        last = len(self._fw) - 1
+        for i, (w, b) in enumerate(zip(self._fw, self._fb, strict=True)):
+            h = w @ h
+            h += b
+            np.tanh(h, out=h)
+            if i == last:
+                h *= self.action_max
+        return h.astype(np.float64)
+
+    def act_reference(self, obs: object) -> np.ndarray:
+        """:meth:`act` computed the plain way (float64, explicit normalisation); for tests."""
+        x = _validate.vector(obs, self.observation_size, "observation")
+        h = np.clip((x - self._mean) * self._inv_std, -self._clip, self._clip)
+        last = len(self._w) - 1
+        for i, (w, b) in enumerate(zip(self._w, self._b, strict=True)):
+            h = w @ h + b
+            h = np.tanh(h) if i < last else self.action_max * np.tanh(h)
+        return h if self.clearance_layer is None else self.clearance_layer.apply(x, h)
+
+
+def _clearance_layer(fields: dict[str, Any] | None) -> ClearanceLayer | None:
+    """The policy's clearance layer from its ``config.json`` entry, or None when it has none."""
+    if fields is None:
+        return None
+    from ippo_ctrl.policy.clearance import ClearanceLayer  # only such a policy needs the QP solver
+
+    try:
+        return ClearanceLayer.from_dict(fields)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DataFileError(f"the policy's clearance_layer is malformed: {exc!r}") from exc
