@@ -43,7 +43,7 @@ import numpy as np
 from _report import code_state, load_average, machine  # benchmarks/_report.py (this script's folder is on sys.path)
 from tqdm import tqdm
 
-from ippo_ctrl.control.controller import Controller, ControllerConfig
+from ippo_ctrl.control import Controller, ControllerConfig
 from ippo_ctrl.policy.policy import Policy
 from ippo_ctrl.sim.closed_loop import ClosedLoop, ClosedLoopConfig, EpisodeResult, first_success, scene_for_seed
 from ippo_ctrl.training.rl.evaluate import EVAL_SEED_BASE, EvalConfig, run_episodes

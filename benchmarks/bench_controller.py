@@ -1,15 +1,22 @@
 """Time ``Controller.step`` with three obstacles and the safety filter active, and compare the QP solvers.
 
-Two scenes, each ``--cycles`` control cycles from the UR5e start pose, on one core:
+Four scenes, each ``--cycles`` control cycles from the start pose, on one core, each controller warmed up
+(:meth:`Controller.warm_up`) first:
 
-* ``adversarial``: a policy that drives the TCP straight into an obstacle at full speed, so the filter
-  limits most cycles (the latency that matters);
-* ``random MLP``: a random 2 x 256 actor (the deployable ``Policy``'s size) among three obstacles.
+* ``adversarial``: a stand-in policy that drives the TCP straight into an obstacle at full speed, so the
+  filter limits most cycles (the latency that matters);
+* ``random MLP``: a random 2 x 256 actor (the deployable ``Policy``'s size) among three obstacles;
+* the shipped policies on their own robot, ``ur5e_2f140`` (``Controller.from_pretrained(name)``):
+  ``ur5e_reach_obstacles`` among the three obstacles (37 observation values, its clearance layer's obstacle
+  rows applied by the controller), and ``ur5e_reach`` (16 values) on its own obstacle-free task and among the
+  three obstacles, which it does not see (the filter limits nearly every cycle, as in ``adversarial``).
 
-``statuses`` counts the cycles by status; ``step_running`` times only the ``ok`` and ``limited`` cycles (a
-controlled stop's cycles are cheaper: no policy, no QP), so that a run that ends in a stop cannot flatter
-the figures. (Until the position limit got its jerk-aware lead bound, the random MLP drove the wrist 3 joint
-into its limit and the controller stopped after about 5,500 of the 10,000 cycles.)
+The three obstacles and the target sit at the same offsets from each robot's TCP. ``statuses`` counts the
+cycles by status; ``step_running`` times only the ``ok`` and ``limited`` cycles (a controlled stop's cycles
+are cheaper: no policy, no QP), so that a run that ends in a stop cannot flatter the figures. The policy's
+work is reported apart: ``step_with_policy_query`` (the cycles that run the policy) and
+``step_before_policy_query`` (the cycles before them, which compute the query's observation); the other
+cycles in ``step_without_policy_query``.
 
 Every QP the filter solved in the adversarial scene is then solved again by each qpsolvers backend
 (``daqp``, ``osqp``, ``proxqp``): time (median, p99), failures, and distance to the default's solution.
@@ -34,7 +41,8 @@ from pathlib import Path
 import numpy as np
 
 import ippo_ctrl.safety.filter as filter_module
-from ippo_ctrl.control.controller import Controller, RobotState
+from ippo_ctrl.control import Controller, RobotState
+from ippo_ctrl.policy import folder
 from ippo_ctrl.policy.policy import Policy
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import RobotModel
@@ -44,6 +52,8 @@ from ippo_ctrl.scene.shapes import Sphere
 
 RESULTS = Path(__file__).resolve().parent / "results"
 Q0 = np.array(START_Q)
+#: The shipped policies timed on their own robots, and whether among the three obstacles.
+SHIPPED = (("ur5e_reach_obstacles", True), ("ur5e_reach", False), ("ur5e_reach", True))
 
 
 def random_policy(folder: Path, seed: int, hidden: int = 256) -> Policy:
@@ -77,31 +87,44 @@ def percentiles(values_s: list[float]) -> dict[str, float]:
 
 
 def run(controller: Controller, cycles: int) -> dict[str, object]:
+    controller.warm_up()
     q, qd = Q0.copy(), np.zeros(6)
-    step_s, solve_s, statuses = [], [], {}
-    policy_s, other_s, running_s = [], [], []
+    step_s, solve_s, statuses, queried, running = [], [], {}, [], []
     clearance = np.inf
     for k in range(cycles):
         start = time.perf_counter()
         cmd = controller.step(RobotState(q, qd, k * 0.002))
         step_s.append(time.perf_counter() - start)
-        (policy_s if cmd.diagnostics.policy_queried else other_s).append(step_s[-1])
-        if cmd.status in ("ok", "limited"):  # a stopping or stopped cycle skips the policy and the QP
-            running_s.append(step_s[-1])
+        queried.append(cmd.diagnostics.policy_queried)
+        running.append(cmd.status in ("ok", "limited"))  # a stopping or stopped cycle skips the policy and the QP
         if cmd.diagnostics.solve_time_s > 0:
             solve_s.append(cmd.diagnostics.solve_time_s)
         statuses[cmd.status] = statuses.get(cmd.status, 0) + 1
         clearance = min(clearance, cmd.diagnostics.min_clearance_m)
         q, qd = cmd.q, cmd.qd
+    before = [*queried[1:], False]  # the cycle before a query prepares its observation
+    kinds = ["query" if a else "prepare" if b else "other" for a, b in zip(queried, before, strict=True)]
     return {
         "step": percentiles(step_s),
-        "step_running": percentiles(running_s),
-        "step_with_policy_query": percentiles(policy_s),
-        "step_without_policy_query": percentiles(other_s),
+        "step_running": percentiles([t for t, r in zip(step_s, running, strict=True) if r]),
+        "step_with_policy_query": percentiles([t for t, k in zip(step_s, kinds, strict=True) if k == "query"]),
+        "step_before_policy_query": percentiles([t for t, k in zip(step_s, kinds, strict=True) if k == "prepare"]),
+        "step_without_policy_query": percentiles([t for t, k in zip(step_s, kinds, strict=True) if k == "other"]),
         "qp_solve": percentiles(solve_s),
         "statuses": statuses,
         "min_clearance_m": float(clearance),
     }
+
+
+def scene(robot: RobotModel) -> tuple[list[Sphere], np.ndarray]:
+    """Three obstacles around the path to the target, at fixed offsets from ``robot``'s TCP at the start [m]."""
+    tcp = robot.tcp_position(Q0)
+    obstacles = [
+        Sphere(tcp + np.array([0.15, 0.05, 0.0]), 0.04),
+        Sphere(tcp + np.array([-0.25, 0.1, 0.1]), 0.03),
+        Sphere(tcp + np.array([0.05, 0.3, 0.15]), 0.03),
+    ]
+    return obstacles, tcp + np.array([0.3, 0.1, 0.0])
 
 
 def calibration(collision: CollisionModel, repeats: int = 7) -> dict[str, float]:
@@ -149,13 +172,7 @@ def main() -> None:
     args = parser.parse_args()
 
     robot = RobotModel.from_name("ur5e")
-    tcp = robot.tcp_position(Q0)
-    obstacles = [
-        Sphere(tcp + np.array([0.15, 0.05, 0.0]), 0.04),
-        Sphere(tcp + np.array([-0.25, 0.1, 0.1]), 0.03),
-        Sphere(tcp + np.array([0.05, 0.3, 0.15]), 0.03),
-    ]
-    target = tcp + np.array([0.3, 0.1, 0.0])
+    obstacles, target = scene(robot)
     recorded: list = []
     original = filter_module.solve_qp
 
@@ -165,7 +182,7 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         base = random_policy(Path(tmp) / "mlp", args.seed)
-        seeker = SeekingPolicy({k: v for k, v in np.load(Path(tmp) / "mlp" / "weights.npz").items()}, base.meta)
+        seeker = SeekingPolicy(folder.read(Path(tmp) / "mlp")[0], base.meta)
         seeker.robot, seeker.goal = robot, obstacles[0].center.copy()
         results = {}
         filter_module.solve_qp = recording
@@ -180,6 +197,13 @@ def main() -> None:
         c.set_target(target)
         c.set_obstacles(obstacles)
         results["random MLP 2 x 256"] = run(c, args.cycles)
+    for name, with_obstacles in SHIPPED:
+        c = Controller.from_pretrained(name)
+        shipped_obstacles, shipped_target = scene(c.robot)
+        c.set_target(shipped_target)
+        c.set_obstacles(shipped_obstacles if with_obstacles else [])
+        where = "among the 3 obstacles" if with_obstacles else "without obstacles"
+        results[f"{name} on {c.policy.spec.observation.robot}, {where}"] = run(c, args.cycles)
 
     report = {
         "benchmark": "Controller.step latency with 3 obstacles; QP solver comparison",

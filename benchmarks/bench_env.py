@@ -2,7 +2,8 @@
 
 For each env and mode:
 
-* single: one ``gymnasium.make`` env stepped in this process;
+* single: one ``gymnasium.make`` env stepped in this process (a reaching env's step is its batched step,
+  ``UR5eReachEnv.step_batch``, of one env);
 * two independent processes: this process and a helper each step one env at the same time, without talking to
   each other: what two processes can get on this machine at that moment at all (its two virtual cores do not
   always give twice one core's speed), measured in the same rounds as the rest;

@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 from _report import code_state, load_average, machine  # benchmarks/_report.py (this script's folder is on sys.path)
 
-from ippo_ctrl.control.controller import Controller, ControllerConfig
+from ippo_ctrl.control import Controller, ControllerConfig
 from ippo_ctrl.hardware import (
     Backend,
     ControlLoop,

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from _report import code_state, machine  # benchmarks/_report.py (this script's folder is on sys.path)
 
-from ippo_ctrl.control.controller import Controller, ControllerConfig
+from ippo_ctrl.control import Controller, ControllerConfig
 from ippo_ctrl.sim.closed_loop import THRESHOLDS_MM, ClosedLoop, ClosedLoopConfig, EpisodeResult, scene_for_seed
 from ippo_ctrl.sim.sim_to_sim import MuJoCoClosedLoop
 from ippo_ctrl.training.rl.evaluate import EVAL_SEED_BASE

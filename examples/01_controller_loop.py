@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ippo_ctrl import Controller, RobotState, Sphere
-from ippo_ctrl.control.controller import ControllerConfig
-from ippo_ctrl.policy.policy import Policy
+from ippo_ctrl import Controller, ControllerConfig, Policy, RobotState, Sphere
 from ippo_ctrl.scene.sampling import START_Q
 
 

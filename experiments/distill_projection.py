@@ -92,7 +92,7 @@ def main() -> None:
 
     teacher = Policy.load(args.teacher)
     settings = {**teacher.env_kwargs, "obstacle_features": args.features}
-    settings.update(projection_m=0.0, start_noise_rad=0.0, replay_collisions=0.0)
+    settings["projection_m"] = 0.0  # the student drives without the env's projection; the expert applies it
     env = gym.make(teacher.env_id, **settings).unwrapped
     projection = StepProjection(env.robot, env._collision, args.clearance)
     step = env.config.max_delta_rad
@@ -282,7 +282,9 @@ def _student_meta(teacher_meta: dict, settings: dict, observation_size: int, lay
     """The teacher's ``config.json`` with the student's env settings, observation size and layer count. A
     teacher's clearance layer is left out: the student learned to act alone, and is scored alone."""
     env_kwargs = {k: v for k, v in settings.items() if k in teacher_meta["env_kwargs"] or k == "obstacle_features"}
-    meta = {key: value for key, value in teacher_meta.items() if key != "clearance_layer"}
+    meta = {
+        key: value for key, value in teacher_meta.items() if key not in ("clearance_layer", "observation", "action")
+    }
     meta |= {"format": FORMAT_VERSION, "env_kwargs": env_kwargs}
     return meta | {"observation_size": observation_size, "layers": layers}
 

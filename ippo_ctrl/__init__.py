@@ -13,7 +13,7 @@ no Gymnasium)::
 """
 
 from ippo_ctrl import _gymnasium
-from ippo_ctrl.control.controller import Controller, ControllerConfig, Diagnostics, JointCommand, RobotState
+from ippo_ctrl.control import Controller, ControllerConfig, Diagnostics, JointCommand, RobotState
 from ippo_ctrl.exceptions import (
     ConfigurationError,
     DataFileError,

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from ippo_ctrl import __version__
 from ippo_ctrl.exceptions import ConfigurationError, IppoCtrlError
 from ippo_ctrl.training.rl.evaluate import EVAL_SEED_BASE, VALIDATION_SEED_BASE
 
@@ -93,11 +94,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    from ippo_ctrl.policy import folder
     from ippo_ctrl.policy.policy import Policy
     from ippo_ctrl.training.rl.evaluate import EvalConfig, evaluate, success_at
 
     path = Path(args.policy)
-    policy = Policy.load(path) if (path / "config.json").is_file() else Policy.from_pretrained(args.policy)
+    policy = Policy.load(path) if folder.is_policy_folder(path) else Policy.from_pretrained(args.policy)
     config = EvalConfig(episodes=args.episodes, env_kwargs=_env_kwargs(args), seed=args.seed)
     out = args.out or (path if path.is_dir() else Path("runs/eval") / args.policy)
     name = args.policy
@@ -219,6 +221,7 @@ def _env_overrides(parser: argparse.ArgumentParser) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ippo-ctrl", description="Safe learned reaching for the UR5e.")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     demo = sub.add_parser(

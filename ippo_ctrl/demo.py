@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from ippo_ctrl.control.controller import Controller, ControllerConfig
+from ippo_ctrl.control import Controller, ControllerConfig
 from ippo_ctrl.scene.sampling import Scene
 from ippo_ctrl.sim.closed_loop import (
     ClosedLoop,

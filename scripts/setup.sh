@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
-# Create (or reuse) .venv with ippo-ctrl and its extras. Safe to run again: it only installs what is missing.
+# Create (or reuse) .venv with ippo-ctrl and every extra (the full development install: what the demo, the
+# tests, the benchmarks and training need). Safe to run again: it only installs what is missing.
 #   PYTHON=python3.11 bash scripts/setup.sh     # choose the interpreter (>= 3.10)
+#   EXTRAS=dev,sim bash scripts/setup.sh        # fewer extras (pyproject.toml lists them)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3}
 VENV=${VENV:-.venv}
-EXTRAS=${EXTRAS:-dev,baselines,sim2sim,sweep}
+EXTRAS=${EXTRAS:-dev,all}
 
 if [ ! -x "$VENV/bin/python" ]; then
   echo "setup: creating $VENV with $($PYTHON --version)"

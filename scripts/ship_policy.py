@@ -2,8 +2,10 @@
 
     python scripts/ship_policy.py runs/ippo_reach_s0 ur5e_reach [--episodes 500] [--eval-mode kinematic physics]
 
-The evaluation runs on the copied files (``ippo-ctrl eval --policy NAME``), so the figures in the model card
-are what a user loading ``Controller.from_pretrained(NAME)`` gets. The card records the training command, seed,
+The policy folder is read and written by :mod:`ippo_ctrl.policy.folder` (a run's older folder gains its
+observation and action spec on the way), and the evaluation runs on the written files (``ippo-ctrl eval
+--policy NAME``), so the figures in the model card are what a user loading ``Controller.from_pretrained(NAME)``
+gets. The card records the training command, seed,
 steps, wall time and machine from the run's ``train_result.json``.
 
 A student of ``experiments/distill_projection.py`` ships the same way: RUN is then a folder whose
@@ -23,6 +25,8 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+
+from ippo_ctrl.policy import folder as policy_folder
 
 REPO = Path(__file__).resolve().parents[1]
 #: The records of a fine-tuned policy's starting point that its folder keeps in ``init/`` (names or patterns).
@@ -101,10 +105,10 @@ def main() -> None:
     training_run = Path(distill["teacher_run"]) if distill else args.run
     # Read everything first: the teacher may be the very policy this replaces.
     kept = {name: (training_run / name).read_bytes() for name in ("metrics.csv", "train_result.json")}
-    kept |= {name: (source / name).read_bytes() for name in ("weights.npz", "config.json")}
+    arrays, meta = policy_folder.read(source)
     if distill:
         kept["distill_result.json"] = distill_file.read_bytes()
-        teacher_config = json.loads((Path(distill["teacher"]) / "config.json").read_text())
+        teacher_config = policy_folder.read_meta(Path(distill["teacher"]))
     record = json.loads(kept["train_result.json"])
     init = Path(record["config"].get("init_policy") or "")
     if init.parts:
@@ -113,11 +117,12 @@ def main() -> None:
     dest = REPO / "policies" / args.name
     if dest.exists():
         shutil.rmtree(dest)
+    policy_folder.write(dest, arrays, meta)
     for name, content in kept.items():
         (dest / name).parent.mkdir(parents=True, exist_ok=True)
         (dest / name).write_bytes(content)
 
-    layer = json.loads(kept["config.json"]).get("clearance_layer")
+    layer = meta.get("clearance_layer")
     runs = [(f"{mode} mode", f"eval_{mode}", ["--mode", mode]) for mode in args.eval_mode]
     if layer:  # also the network without its layer, for comparison
         runs.append(("network alone, kinematic mode", "eval_network_alone", ["--mode", "kinematic", "--network-alone"]))
@@ -169,7 +174,7 @@ def main() -> None:
     if distill:
         lines += _distillation(distill, teacher_config, record, args)
     elif args.snapshot:
-        shipped_steps = json.loads((dest / "config.json").read_text())["steps"]
+        shipped_steps = meta["steps"]
         lines.append(f"- shipped: the run's snapshot at {shipped_steps:,} of its {record['steps']:,} steps")
         selection = args.run / "selection.json"
         if selection.is_file():  # written by `ippo-ctrl select RUN`

@@ -11,18 +11,32 @@ from typing import Any, TypeVar
 import numpy as np
 import pytest
 
-from ippo_ctrl.control.controller import Controller, ControllerConfig, JointCommand
+from ippo_ctrl.control import Controller, ControllerConfig, JointCommand
 from ippo_ctrl.hardware import Backend
-from ippo_ctrl.robot.model import JointLimits
+from ippo_ctrl.robot.model import JointLimits, RobotModel
+from ippo_ctrl.safety import SafetyConfig
 from ippo_ctrl.scene.sampling import Scene
 from ippo_ctrl.sim.closed_loop import scene_for_seed
+from ippo_ctrl.training.rl.evaluate import VALIDATION_SEED_BASE
+from tests.clearance_oracle import ClearanceOracle
 
 B = TypeVar("B", bound=Backend)
 
 #: The pretrained policy behind the closed-loop hardware tests (hybrid mode).
 LOOP_POLICY = "ur5e_reach_obstacles"
-#: The closed-loop hardware tests' scene: the arm slides along an obstacle at the 20 mm clearance, the filter
-#: active (as in test_closed_loop).
+#: The scenes every backend's closed loop reaches (validation seeds, never the evaluation protocol's), and
+#: whether the safety filter is at work on the way (more than 100 limited cycles): 151 and 121 slide along an
+#: obstacle about 1 mm outside the 20 mm clearance, 9 passes one 1.5 mm outside it, 2 slides along the table 1 mm
+#: outside its 10 mm clearance, 0 has a free path.
+LOOP_SEEDS = {
+    VALIDATION_SEED_BASE + 151: True,
+    VALIDATION_SEED_BASE + 121: True,
+    VALIDATION_SEED_BASE + 9: False,
+    VALIDATION_SEED_BASE + 2: True,
+    VALIDATION_SEED_BASE + 0: False,
+}
+#: The fault tests' scene: the arm slides along an obstacle at the 20 mm clearance, moving at ~0.8 rad/s at
+#: :data:`FAULT_CYCLE` (a training-range seed).
 LOOP_SEED = 1008
 #: The cycle at which the fault tests strike: 0.3 s into the reach, the arm moving at ~0.8 rad/s.
 FAULT_CYCLE = 150
@@ -49,14 +63,15 @@ def scene_on(controller: Controller, seed: int = LOOP_SEED) -> Scene:
 
 def free_loopback_host(*ports: int) -> str:
     """A loopback address where every TCP port in ``ports`` (default: 30004) is free (ur-rtde's interfaces
-    cannot change their ports, see :data:`UR_RTDE_PORTS`); skips the test when none is found."""
+    cannot change their ports, see :data:`UR_RTDE_PORTS`); fails the test when none is found (a machine that
+    cannot give a test a loopback port is broken, not a reason to skip it)."""
     wanted = ports or (30004,)
     rng = random.Random()
     for _ in range(50):
         host = f"127.{rng.randrange(1, 255)}.{rng.randrange(1, 255)}.{rng.randrange(2, 255)}"
         if all(_port_free(host, port) for port in wanted):
             return host
-    pytest.skip(f"no loopback address with ports {wanted} free")
+    pytest.fail(f"no loopback address with ports {wanted} free")
 
 
 def _port_free(host: str, port: int) -> bool:
@@ -85,6 +100,17 @@ def assert_commands_within_limits(
     assert np.all(np.abs(np.diff(qd, axis=0)) <= limits.acceleration * dt_s * (1 + rtol) + 1e-12)
     if jerk:
         assert np.all(np.abs(np.diff(qdd, axis=0)) <= limits.jerk * dt_s * (1 + rtol) + 1e-12)
+
+
+def clearance_margins(
+    robot: RobotModel, qs: Sequence[np.ndarray], obstacles: Sequence[object], safety: SafetyConfig
+) -> dict[str, float]:
+    """Per kind (obstacle, table, self), the smallest clearance over the arm positions ``qs`` less the kind's own
+    configured clearance [m]: the tests' clearance oracle on the capsules, not the controller's own report."""
+    oracle = ClearanceOracle(robot.urdf_path.stem)
+    worst = np.min([oracle.clearances(q, obstacles) for q in qs], axis=0)  # type: ignore[arg-type]
+    need = np.array([safety.obstacle_clearance_m, safety.table_clearance_m, safety.self_clearance_m])
+    return dict(zip(("obstacle", "table", "self"), (worst - need).tolist(), strict=True))
 
 
 def recording(backend_class: type[B]) -> type[B]:

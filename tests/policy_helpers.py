@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ippo_ctrl.policy import folder as policy_folder
 from ippo_ctrl.policy.policy import Policy
 
 
@@ -36,10 +36,7 @@ class ScriptedPolicy(Policy):
 
     @classmethod
     def make(cls, tmp: Path, observation_size: int = 19, **kwargs: Any) -> ScriptedPolicy:
-        folder = write_random_policy(tmp, observation_size=observation_size, **kwargs)
-        meta = json.loads((folder / "config.json").read_text())
-        with np.load(folder / "weights.npz") as data:
-            weights = {k: data[k] for k in data.files}
+        weights, meta = policy_folder.read(write_random_policy(tmp, observation_size=observation_size, **kwargs))
         policy = cls(weights, meta)
         policy.next_action = np.zeros(6)
         return policy

@@ -101,7 +101,9 @@ def test_a_policy_with_a_layer_applies_it(tmp_path: Path) -> None:
     env = _env()
     layer = env.clearance_layer
     assert layer is not None
-    folder = write_random_policy(tmp_path / "p", observation_size=observation_size(3, "gradient"), scale=3.0)
+    folder = write_random_policy(
+        tmp_path / "p", observation_size=observation_size(3, "gradient"), scale=3.0, env_kwargs=KWARGS
+    )
     meta = json.loads((folder / "config.json").read_text())
     meta["clearance_layer"] = layer.to_dict()
     (folder / "config.json").write_text(json.dumps(meta))

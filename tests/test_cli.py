@@ -126,3 +126,15 @@ def test_eval_scores_a_layered_policy_with_and_without_its_layer(
     alone = json.loads((out / "alone" / "eval.json").read_text())
     assert layered["episodes"] == alone["episodes"] == 3
     assert layered["final_error_mm"] != alone["final_error_mm"]  # the layer changes some of the steps
+
+
+def test_version(capsys: pytest.CaptureFixture[str]) -> None:
+    """``ippo-ctrl --version`` and ``python -m ippo_ctrl --version`` print the package's version and exit 0."""
+    import ippo_ctrl
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0
+    assert capsys.readouterr().out.strip() == f"ippo-ctrl {ippo_ctrl.__version__}"
+    result = subprocess.run([sys.executable, "-m", "ippo_ctrl", "--version"], capture_output=True, text=True)
+    assert result.returncode == 0 and result.stdout.strip() == f"ippo-ctrl {ippo_ctrl.__version__}"

@@ -1,7 +1,8 @@
 """The Controller in closed loop with PyBullet (ippo_ctrl.sim.closed_loop): same scenes as the env, reaches without
 contact, tracks the command, survives a moving obstacle, and reports what its trace shows.
 
-Seeds are below 2**31 (training range), never the evaluation seeds the benchmark scores.
+The reaches run the five validation scenes of ``tests.hil_helpers.LOOP_SEEDS``; the other checks
+training-range scenes. Never the evaluation seeds the benchmark scores.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import numpy as np
 import pytest
 
 import ippo_ctrl  # noqa: F401  (registers the env ids)
-from ippo_ctrl.control.controller import Controller, ControllerConfig
+from ippo_ctrl.control import Controller, ControllerConfig
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.scene.shapes import Sphere
@@ -26,6 +27,8 @@ from ippo_ctrl.sim.closed_loop import (
     first_success,
     scene_for_seed,
 )
+from ippo_ctrl.training.rl.evaluate import VALIDATION_SEED_BASE
+from tests.hil_helpers import LOOP_SEEDS, clearance_margins
 
 POLICY = "ur5e_reach_obstacles"
 #: PyBullet's closest points read up to 1 mm below Coal's exact capsule distances (its collision margin).
@@ -43,7 +46,7 @@ def test_scene_for_seed_is_the_env_scene() -> None:
     robot = RobotModel.from_name("ur5e_2f140")
     env = gym.make("ippo_ctrl/UR5eReachObstacles-v0", robot="ur5e_2f140", mode="kinematic")
     try:
-        for seed in (3, 1000, 2**31 + 12_345):
+        for seed in (3, 1000, VALIDATION_SEED_BASE + 7):
             env.reset(seed=seed)
             scene = scene_for_seed(seed, robot)
             np.testing.assert_array_equal(scene.target, env.unwrapped.target)
@@ -54,10 +57,11 @@ def test_scene_for_seed_is_the_env_scene() -> None:
         env.close()
 
 
-@pytest.mark.parametrize("seed", [1008, 1002])
+@pytest.mark.parametrize("seed", LOOP_SEEDS)
 def test_hybrid_reaches_2_mm_without_contact(hybrid_loop: ClosedLoop, seed: int) -> None:
-    """Seed 1008 slides along an obstacle at the 20 mm clearance (filter active); 1002 has a free path."""
-    result = hybrid_loop.run(scene_for_seed(seed, hybrid_loop.robot), seed=seed)
+    """The validation scenes (tests/hil_helpers.py): along obstacles and the table at their clearances, and free."""
+    scene = scene_for_seed(seed, hybrid_loop.robot)
+    result = hybrid_loop.run(scene, seed=seed)
     tolerance = hybrid_loop.controller.config.tracking_tolerance_rad
     assert result.success[2.0] and result.success[50.0]
     assert result.final_error_m < 2e-3
@@ -65,12 +69,13 @@ def test_hybrid_reaches_2_mm_without_contact(hybrid_loop: ClosedLoop, seed: int)
     assert result.tracking_ok and result.max_tracking_gap_rad < tolerance
     assert result.max_tracking_gap_rad < 1e-4  # stiff position control: the joints land on the command
     assert result.stop_reason == "" and set(result.statuses) <= {"ok", "limited"}
-    clearance = hybrid_loop.controller.config.safety.obstacle_clearance_m
-    assert result.min_clearance_m >= min(clearance, 0.01) - 1e-6  # table clearance is 10 mm
-    assert result.sim_min_obstacle_clearance_m >= clearance - SIM_MARGIN_M - 1e-6
-    if seed == 1008:
+    safety = hybrid_loop.controller.config.safety
+    margins = clearance_margins(hybrid_loop.robot, result.trace.q_cmd, scene.obstacles, safety)
+    assert min(margins.values()) >= -1e-9, margins  # every kind against its own clearance, by the oracle
+    assert result.sim_min_obstacle_clearance_m >= safety.obstacle_clearance_m - SIM_MARGIN_M - 1e-6
+    if LOOP_SEEDS[seed]:
         assert result.statuses.get("limited", 0) > 100  # the filter did work here
-        assert result.sim_min_obstacle_clearance_m < 0.03
+        assert min(margins.values()) < 5e-3  # within 5 mm of a clearance
 
 
 def test_moving_obstacle_stays_contact_free(hybrid_loop: ClosedLoop) -> None:

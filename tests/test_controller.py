@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import ippo_ctrl
-from ippo_ctrl.control.controller import Controller, ControllerConfig, JointCommand, RobotState
+from ippo_ctrl.control import Controller, ControllerConfig, JointCommand, RobotState
 from ippo_ctrl.control.smoothing import Smoother
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError, UnknownNameError
 from ippo_ctrl.policy.policy import Policy
@@ -16,7 +16,10 @@ from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.safety import MotionState, SafetyConfig
 from ippo_ctrl.scene.sampling import START_Q
 from ippo_ctrl.scene.shapes import Sphere
-from tests.hil_helpers import scene_on
+from ippo_ctrl.sim.closed_loop import scene_for_seed
+from ippo_ctrl.training.rl.evaluate import VALIDATION_SEED_BASE
+from tests.hil_helpers import clearance_margins, scene_on
+from tests.motion_oracle import Sample, assert_one_motion
 from tests.policy_helpers import ScriptedPolicy, random_policy
 
 Q0 = np.array(START_Q)
@@ -27,12 +30,21 @@ TCP0 = ROBOT.tcp_position(Q0)
 class ReachingPolicy(ScriptedPolicy):
     """A stand-in for a trained policy: a damped least-squares step toward the target, as a delta action."""
 
+    #: Where the policy aims, relative to the target [m] (zero: at the target itself).
+    aim_offset = np.zeros(3)
+
     def act(self, obs: object) -> np.ndarray:
         o = np.asarray(obs, dtype=float)
-        q, err = o[:6], o[13:16]
+        q, err = o[:6], o[13:16] + self.aim_offset
         J = ROBOT.frame_jacobian(q, ROBOT.tcp_frame)[:3]
         dq = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(3), 0.5 * err)
         return np.clip(dq / 0.1, -1.0, 1.0)
+
+
+class ShortReachingPolicy(ReachingPolicy):
+    """A policy that stops short: it reaches for a point 30 mm above the target (inside the hybrid radius)."""
+
+    aim_offset = np.array([0.0, 0.0, 0.03])
 
 
 def run(controller: Controller, steps: int, q: np.ndarray = Q0) -> list[JointCommand]:
@@ -186,6 +198,9 @@ def test_absolute_actions_approach_at_the_speed_limit(tmp_path: Path) -> None:
 
 
 def test_obstacle_on_the_path_is_respected(tmp_path: Path) -> None:
+    """A sphere on the straight way to the target: the reaching policy runs into it, the filter holds the arm at
+    the obstacle clearance (20 mm), which the oracle measures at every command, each kind of clearance against
+    its own; the arm is held (not stopped), and every cycle is one motion with the last."""
     policy = ReachingPolicy.make(tmp_path / "r", observation_size=19)
     c = Controller(policy)
     target = TCP0 + np.array([0.3, 0.0, 0.0])
@@ -194,24 +209,32 @@ def test_obstacle_on_the_path_is_respected(tmp_path: Path) -> None:
     c.set_obstacles([obstacle])
     assert c.collision.min_distance(Q0) > 0.05
     cmds = run(c, 800)
-    assert min(cmd.diagnostics.min_clearance_m for cmd in cmds) >= 0.01 - 1e-9
-    assert any(cmd.status == "limited" or cmd.status == "stopping" for cmd in cmds)
+    margins = clearance_margins(ROBOT, [cmd.q for cmd in cmds], [obstacle], c.config.safety)
+    assert min(margins.values()) >= -1e-9, margins
+    assert margins["obstacle"] < 2e-3, margins  # held at the obstacle clearance: the row bound
+    assert {cmd.status for cmd in cmds} == {"ok", "limited"}
+    assert_one_motion(
+        [Sample(Q0, np.zeros(6), np.zeros(6)), *(Sample(m.q, m.qd, m.qdd) for m in cmds)], c.limits, 0.002
+    )
 
 
 @pytest.mark.parametrize("offset", [(0.12, -0.08, -0.1), (-0.15, 0.05, 0.1)])
 def test_hybrid_mode_reaches_the_target_to_sub_millimetre(tmp_path: Path, offset: tuple[float, ...]) -> None:
-    """Closed loop on a kinematic integration (q += qd dt), free scene: the task term finishes the reach."""
-    policy = ReachingPolicy.make(tmp_path / "r", observation_size=16)
-    c = Controller(policy, config=ControllerConfig(mode="hybrid"))
+    """Closed loop on a kinematic integration (q += qd dt), free scene, with a policy that stops 30 mm short:
+    in policy mode the arm ends there; in hybrid mode the task term finishes the reach."""
     target = TCP0 + np.array(offset)
-    c.set_target(target)
-    q, qd = Q0.copy(), np.zeros(6)
-    for k in range(3000):
-        cmd = c.step(RobotState(q, qd, k * 0.002))
-        assert cmd.status in ("ok", "limited"), cmd.diagnostics
-        q, qd = q + cmd.qd * 0.002, cmd.qd
-    error = float(np.linalg.norm(ROBOT.tcp_position(q) - target))
-    assert error < 1e-3, error
+    errors = {}
+    for mode in ("policy", "hybrid"):
+        policy = ShortReachingPolicy.make(tmp_path / mode, observation_size=16)
+        c = Controller(policy, config=ControllerConfig(mode=mode))
+        c.set_target(target)
+        q, qd = Q0.copy(), np.zeros(6)
+        for k in range(3000):
+            cmd = c.step(RobotState(q, qd, k * 0.002))
+            assert cmd.status in ("ok", "limited"), cmd.diagnostics
+            q, qd = q + cmd.qd * 0.002, cmd.qd
+        errors[mode] = float(np.linalg.norm(ROBOT.tcp_position(q) - target))
+    assert errors["policy"] > 0.02 and errors["hybrid"] < 1e-3, errors
 
 
 def test_a_stalled_policy_hands_the_reach_to_the_task_term(tmp_path: Path) -> None:
@@ -256,18 +279,19 @@ def test_a_tracked_target_continues_the_reach_and_a_jump_starts_a_new_one(tmp_pa
 
 
 def test_a_blocked_task_keeps_the_task_with_the_free_joints() -> None:
-    """A closed-loop benchmark scene where the policy stops about 8 cm short, behind an obstacle, and the task
-    term, handed the lead by the stall detector, runs into the obstacle with its own joint velocity: projected
-    onto the safe set it stops about 8 mm short; with the task in the filter's objective (``task_weight``) the
-    joints the TCP position leaves free carry it around. Ideal robot."""
+    """A validation scene (233) where the policy stalls behind an obstacle, and the task term, handed the lead by
+    the stall detector, runs into the obstacle with its own joint velocity: projected onto the safe set it
+    stops about 26 mm short; with the task in the filter's objective (``task_weight``) the joints the TCP
+    position leaves free carry it around, the arm 1 mm outside the obstacle clearance. Ideal robot."""
     errors = {}
     for weight in (0.0, 100.0):
         c = Controller.from_pretrained(
             "ur5e_reach_obstacles", config=ControllerConfig(mode="hybrid", stall_s=1.0, task_weight=weight)
         )
-        scene = scene_on(c, 2147496163)
+        scene = scene_on(c, VALIDATION_SEED_BASE + 233)
         cmds = run(c, 5000)
-        assert min(cmd.diagnostics.min_clearance_m for cmd in cmds) >= 0.02 - 1e-6
+        margins = clearance_margins(c.robot, [cmd.q for cmd in cmds], scene.obstacles, c.config.safety)
+        assert 0.0 <= margins["obstacle"] < 2e-3 and min(margins.values()) >= 0.0, margins
         errors[weight] = float(np.linalg.norm(c.robot.tcp_position(cmds[-1].q) - scene.target))
     assert errors[0.0] > 5e-3 and errors[100.0] < 1e-4, errors
 
@@ -347,7 +371,7 @@ def test_geometry_observation_slots(tmp_path: Path, count: int) -> None:
             assert seen[16 + slot] == pytest.approx(d[order[slot]], abs=1e-12)
             np.testing.assert_allclose(seen[19 + 6 * slot : 25 + 6 * slot], geometry[order[slot]], atol=1e-12)
         else:
-            far = controller.config.far_distance_m
+            far = controller.observation_spec.far_distance_m
             assert seen[16 + slot] == far
             np.testing.assert_array_equal(seen[19 + 6 * slot : 25 + 6 * slot], [0, 0, far, 0, 0, far])
     assert np.all(np.diff(seen[16:19]) >= 0)
@@ -386,17 +410,18 @@ def test_query_observation_prepared_a_cycle_early_is_the_query_cycles_own(tmp_pa
 
 
 def test_a_capsule_tilting_past_level_near_the_table_is_braked_in_time() -> None:
-    """A low, far target (evaluation seed 2147496405 of the obstacle-free task): the gripper capsule comes
-    down to the table tilted, and its far end overtakes the near one as the lowest point. With one row per
-    capsule the table distance's gradient jumped there (0.04 to 0.10 m/s of approach in one cycle), the QP had
-    no solution within the jerk limit and the arm stopped 100 mm short; with a row per capsule end (each end's
-    distance is smooth) the far end is braked while it approaches and the reach completes."""
+    """A low, far target (validation seed 595 of the obstacle-free task, 0.87 m out and 5 cm up): the gripper
+    capsule comes down to the table tilted, its far end lowest, and the table rows (one per capsule end, see
+    DEVELOPERS.md, "Table pairs per capsule end") hold it 1 mm outside the clearance while the reach completes,
+    without a stop."""
     c = Controller.from_pretrained("ur5e_reach", config=ControllerConfig(mode="hybrid"))
-    target = np.array([0.884, -0.045, 0.066])
+    target = scene_for_seed(VALIDATION_SEED_BASE + 595, c.robot, n_obstacles=0).target
     c.set_target(target)
     cmds = run(c, 4000)
     assert {cmd.status for cmd in cmds} <= {"ok", "limited"}, c.stop_reason
-    assert min(cmd.diagnostics.min_clearance_m for cmd in cmds) >= c.config.safety.table_clearance_m
+    assert sum("table" in cmd.diagnostics.active for cmd in cmds) > 100  # the table rows at work
+    margins = clearance_margins(c.robot, [cmd.q for cmd in cmds], [], c.config.safety)
+    assert 0.0 <= margins["table"] < 2e-3 and margins["self"] >= 0.0, margins
     assert float(np.linalg.norm(c.robot.tcp_position(cmds[-1].q) - target)) < 1e-4
 
 
@@ -420,5 +445,5 @@ def test_gradient_observation_slots(tmp_path: Path) -> None:
     for slot, k in enumerate(order):
         assert seen[16 + slot] == pytest.approx(full[16 + k], abs=1e-12)
         np.testing.assert_allclose(seen[19 + 6 * slot : 25 + 6 * slot], full[18 + 6 * k : 24 + 6 * k], atol=1e-12)
-    assert seen[18] == controller.config.far_distance_m
+    assert seen[18] == controller.observation_spec.far_distance_m
     np.testing.assert_array_equal(seen[31:37], np.zeros(6))

@@ -39,16 +39,21 @@ def _scene_with_an_obstacle_in_the_way(env: UR5eReachObstacles) -> tuple[np.ndar
 def test_a_step_that_keeps_clear_is_unchanged() -> None:
     env = UR5eReachObstacles(mode="kinematic", projection_m=CLEARANCE)
     env.reset(seed=0, options={"obstacles": [Sphere(np.array([3.0, 3.0 + i, 3.0]), 0.025) for i in range(3)]})
-    assert env._projection is not None
+    assert env._projection is not None and env.clearance_layer is None
+    pairs = env._projection.pairs
+    assert isinstance(pairs, StepProjection)
     dq = np.array([0.05, -0.02, 0.03, 0.0, 0.01, -0.04])
     q = env.q
-    assert env._projection(q, dq, -STEP * np.ones(6), STEP * np.ones(6)) is dq
+    assert pairs(q, dq, -STEP * np.ones(6), STEP * np.ones(6)) is dq
+    q_target = q + dq  # the env's whole projection leaves the step alone too, and charges nothing
+    assert env._projection(q, q_target, env._obs64) == (q_target, False, 0.0)
 
 
 def test_the_projection_is_the_nearest_increment_that_keeps_the_clearance() -> None:
     env = UR5eReachObstacles(mode="kinematic", projection_m=CLEARANCE)
     q, dq = _scene_with_an_obstacle_in_the_way(env)
-    projection = env._projection
+    assert env._projection is not None
+    projection = env._projection.pairs
     assert isinstance(projection, StepProjection)
     lb, ub = -STEP * np.ones(6), STEP * np.ones(6)
     assert env._collision.min_distance(q + dq) < CLEARANCE  # the request comes too close
@@ -72,7 +77,8 @@ def test_the_rows_are_the_first_order_distances() -> None:
     """``rows(q)``: one row per pair in reach, ``h`` its distance less the clearance, ``g`` its closing rate."""
     env = UR5eReachObstacles(mode="kinematic", projection_m=CLEARANCE)
     q, dq = _scene_with_an_obstacle_in_the_way(env)
-    projection = env._projection
+    assert env._projection is not None
+    projection = env._projection.pairs
     assert isinstance(projection, StepProjection)
     g, h = projection.rows(q)
     _, near = env._collision.near_set(q, projection.influence_m, jacobians=True)

@@ -5,10 +5,18 @@ from __future__ import annotations
 import math
 import re
 
+import numpy as np
 import pytest
 
 from ippo_ctrl.exceptions import ConfigurationError, UnknownNameError
-from ippo_ctrl.training.reward import REWARDS, RewardConfig, obstacle_penalty, reach_reward, reward_config
+from ippo_ctrl.training.reward import (
+    REWARDS,
+    RewardConfig,
+    obstacle_penalty,
+    reach_reward,
+    reach_rewards,
+    reward_config,
+)
 
 
 def test_defaults_are_the_papers_constants() -> None:
@@ -50,6 +58,29 @@ def test_authors_variant_hand_computed() -> None:
     assert reach_reward(0.3, [0.04], contact=True, config=cfg) == pytest.approx(base - 1.0, abs=1e-12)
     # The paper's reward has no contact penalty.
     assert reach_reward(0.3, [], contact=True) == reach_reward(0.3, [], contact=False)
+
+
+def test_many_steps_at_once_hand_computed() -> None:
+    """reach_rewards, row by row the cases above (reach_reward is its batch of one)."""
+    error = np.array([0.1, 0.2, 0.3, 0.3, 0.0])
+    d_obs = np.array([[1.0, 1.0, 1.0], [0.01, 0.1, -0.01], [0.04, 1.0, 1.0], [0.04, 1.0, 1.0], [0.05, 0.05, 0.05]])
+    contact = np.array([False, False, False, True, True])
+    cfg = RewardConfig(d_max=0.08, contact_penalty=1.0, w_clearance=0.5)
+    clearance = np.array([0.2, 0.2, 0.2, 0.2, 0.04])  # psi_c = 0 in the first four, 0.5 in the last
+    expected = [
+        -(1e-5 + math.log(0.0101)),
+        -(1e-3 * 0.04 + math.log(0.0401) + 0.1 * (0.875 + 0.0 + 1.125)),  # d_max 0.08: psi 0.875, 0, 1.125
+        -(1e-3 * 0.09 + math.log(0.0901) + 0.1 * 0.5),
+        -(1e-3 * 0.09 + math.log(0.0901) + 0.1 * 0.5) - 1.0,
+        -(math.log(1e-4) + 0.1 * 3 * 0.375) - 0.5 * 0.5 - 1.0,  # psi 0.375 each; clearance term; contact
+    ]
+    values = reach_rewards(error, d_obs, contact, cfg, clearance)
+    assert values.shape == (5,) and values == pytest.approx(expected, abs=1e-12)
+    for i in range(5):
+        assert reach_reward(error[i], d_obs[i], bool(contact[i]), cfg, clearance[i]) == values[i]
+    free = reach_rewards(error, np.empty((5, 0)), contact)  # no obstacles, the paper's constants
+    assert free == pytest.approx([-(e * e * 1e-3 + math.log(e * e + 1e-4)) for e in error.tolist()], abs=1e-12)
+    np.testing.assert_allclose(obstacle_penalty(d_obs, 0.05), [0.0, 2.0, 0.2, 0.2, 0.0], rtol=0, atol=1e-12)
 
 
 def test_reward_falls_with_error() -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import re
 import warnings
 
@@ -15,7 +17,7 @@ import ippo_ctrl  # noqa: F401  (registers the ids)
 from ippo_ctrl import Sphere
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError, UnknownNameError
 from ippo_ctrl.scene.sampling import START_Q
-from ippo_ctrl.training.envs import UR5eReachEnv, UR5eReachObstacles
+from ippo_ctrl.training.envs import ReachConfig, UR5eReachEnv, UR5eReachObstacles
 from ippo_ctrl.training.reward import RewardConfig, reach_reward
 
 IDS = ("ippo_ctrl/UR5eReach-v0", "ippo_ctrl/UR5eReachObstacles-v0")
@@ -53,11 +55,11 @@ def test_check_env(env_id: str, mode: str) -> None:
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("env_id", IDS)
 def test_seed_determinism(env_id: str, mode: str) -> None:
-    env = gym.make(env_id, mode=mode, start_noise_rad=0.2)
+    env = gym.make(env_id, mode=mode, focus_targets=0.5)
     obs_a, rew_a = _rollout(env, seed=7, steps=30)
     _rollout(env, seed=3, steps=15, action_seed=5)  # a different history in between
     obs_b, rew_b = _rollout(env, seed=7, steps=30)
-    fresh = gym.make(env_id, mode=mode, start_noise_rad=0.2)
+    fresh = gym.make(env_id, mode=mode, focus_targets=0.5)
     obs_c, rew_c = _rollout(fresh, seed=7, steps=30)
     for other_obs, other_rew in ((obs_b, rew_b), (obs_c, rew_c)):
         assert len(other_obs) == len(obs_a)
@@ -155,29 +157,8 @@ def test_collision_with_an_obstacle_on_a_link(mode: str, link: str) -> None:
     env.close()
 
 
-def test_replay_collisions_brings_a_collision_scene_back_once() -> None:
-    env = UR5eReachObstacles(mode="kinematic", replay_collisions=1.0)
-    q0 = np.array(START_Q) + 0.01
-    obstacles = _obstacle_on(env, "forearm_link", q0)
-    target = np.array([0.4, -0.4, 0.3])
-    env.reset(seed=0, options={"q": q0, "target": target, "obstacles": obstacles})
-    _, _, terminated, _, info = env.step(np.zeros(6))
-    assert info["collision"] and terminated
-    env.reset()  # replays the scene: start pose, target and obstacles
-    np.testing.assert_array_equal(env.q, q0)
-    np.testing.assert_array_equal(env.target, target)
-    assert env.obstacles == obstacles
-    env.reset()  # replayed once: a fresh scene now
-    assert not np.array_equal(env.target, target)
-    env.reset(seed=1, options={"q": q0, "target": target, "obstacles": obstacles})
-    env.step(np.zeros(6))
-    env.reset(seed=2)  # a seeded reset empties the store (a run is reproducible from it)
-    assert not np.array_equal(env.target, target)
-    env.close()
-
-
 def test_focus_targets_draws_that_share_of_the_targets_from_the_far_low_shell() -> None:
-    from ippo_ctrl.training.envs.reach import FOCUS_WORKSPACE
+    from ippo_ctrl.training.envs.devices import FOCUS_WORKSPACE
 
     def targets(**kwargs: object) -> np.ndarray:
         env = UR5eReachEnv(mode="kinematic", **kwargs)  # type: ignore[arg-type]
@@ -208,8 +189,6 @@ def test_evaluation_turns_training_only_settings_off() -> None:
         def __init__(self) -> None:
             self.env_kwargs = {
                 "mode": "kinematic",
-                "replay_collisions": 0.5,
-                "start_noise_rad": 0.3,
                 "projection_m": 0.03,
                 "projection_penalty": 10.0,
                 "focus_targets": 0.5,
@@ -217,14 +196,12 @@ def test_evaluation_turns_training_only_settings_off() -> None:
 
     assert eval_env_kwargs(_Trained(), EvalConfig()) == {  # type: ignore[arg-type]
         "mode": "kinematic",
-        "replay_collisions": 0.0,
-        "start_noise_rad": 0.0,
         "projection_m": 0.0,
         "projection_penalty": 10.0,
         "focus_targets": 0.0,
     }
-    asked = EvalConfig(env_kwargs={"start_noise_rad": 0.1})
-    assert eval_env_kwargs(_Trained(), asked)["start_noise_rad"] == 0.1  # type: ignore[arg-type]
+    asked = EvalConfig(env_kwargs={"focus_targets": 0.1})
+    assert eval_env_kwargs(_Trained(), asked)["focus_targets"] == 0.1  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -382,17 +359,30 @@ def test_stable_baselines3_ppo_runs(env_id: str) -> None:
     env.close()
 
 
-def test_shield_refuses_table_contact_but_not_obstacles() -> None:
-    low = np.array([1.57, -0.3, 0.6, -1.57, -1.57, 0.0])  # the wrist 12 mm above the table
-    down = np.array([0.0, 1.0, 0.0, 0.0, 0.0, 0.0])  # shoulder lift +0.1 rad: the arm dips into the table
-    plain = gym.make("ippo_ctrl/UR5eReach-v0", mode="kinematic")
-    shielded = gym.make("ippo_ctrl/UR5eReach-v0", mode="kinematic", shield=True)
-    for env in (plain, shielded):
-        env.reset(seed=0, options={"q": low})
-    *_, info_plain = plain.step(down)
-    assert info_plain["collision"] and not info_plain["shielded"]
-    obs, _, terminated, _, info = shielded.step(down)
-    assert info["shielded"] and not info["collision"] and not terminated
-    np.testing.assert_allclose(obs[:6], low, atol=1e-6)  # the joints stayed
-    _, _, _, _, info = shielded.step(-down)  # moving away is allowed
-    assert not info["shielded"]
+def test_settings_are_the_configs_fields_and_nothing_else() -> None:
+    env = gym.make("ippo_ctrl/UR5eReach-v0", mode="kinematic", episode_steps=7, reward="authors")
+    cfg = env.unwrapped.config
+    assert isinstance(cfg, ReachConfig) and cfg.episode_steps == 7 and cfg.reward == RewardConfig.authors()
+    assert UR5eReachEnv(mode="kinematic", reward={"w2": 1.0}).config.reward == RewardConfig(w2=1.0)
+    assert UR5eReachObstacles(mode="kinematic").config.n_obstacles == 3
+    names = ", ".join(f.name for f in dataclasses.fields(ReachConfig))
+    for unknown in ("shield", "start_noise_rad", "replay_collisions"):  # not settings of these envs
+        message = f"unknown env settings ['{unknown}']. Expected some of: {names}"
+        with pytest.raises(ConfigurationError, match=re.escape(message)):
+            gym.make("ippo_ctrl/UR5eReach-v0", mode="kinematic", **{unknown: 1.0})
+    with pytest.raises(ConfigurationError, match=re.escape("unknown env settings ['mood', 'steps']")):
+        UR5eReachEnv(mood="kinematic", steps=3)
+
+
+@pytest.mark.parametrize("name", ["ur5e_reach", "ur5e_reach_obstacles"])
+def test_the_shipped_policies_training_settings_make_an_env(name: str) -> None:
+    """Every setting a shipped policy was trained with (its train_config's env_kwargs) still builds its env."""
+    from ippo_ctrl._resources import data_dir
+
+    meta = json.loads((data_dir("policies") / name / "config.json").read_text())
+    train = meta["train_config"]
+    env = gym.make(train["env_id"], **train["env_kwargs"])
+    assert env.observation_space.shape == (meta["observation_size"],)
+    env.reset(seed=0)
+    env.step(np.zeros(6, dtype=np.float32))
+    env.close()

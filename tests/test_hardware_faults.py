@@ -32,8 +32,11 @@ from typing import Any
 
 import numpy as np
 import pytest
+import rtde_receive  # ur-rtde and python-can (hil.can_drives) are core dependencies: no skip without them
 
-from ippo_ctrl.control.controller import Controller, JointCommand, RobotState
+from hil.can_drives import DriveSim
+from hil.ur_sim import SAFETY_EMERGENCY_STOP, URSimProcess
+from ippo_ctrl.control import Controller, JointCommand, RobotState
 from ippo_ctrl.hardware import (
     BackendError,
     CANBackend,
@@ -94,9 +97,6 @@ RecordingCANBackend = recording(CANBackend)
 
 @pytest.fixture
 def drives() -> Iterator[Any]:
-    pytest.importorskip("can", reason="python-can is not installed (pip install python-can)")
-    from hil.can_drives import DriveSim
-
     channel = f"ippo-faults-{uuid.uuid4().hex[:8]}"
     with DriveSim(channel=channel, node_ids=NODES, q0=START_Q, heartbeat_period_s=0.02) as sim:
         yield sim
@@ -213,9 +213,6 @@ class SimControl:
 
 
 def test_emergency_stop_mid_motion_over_rtde(controller: Controller, scene) -> None:
-    rtde_receive = pytest.importorskip("rtde_receive", reason="ur-rtde's rtde_receive cannot be imported")
-    from hil.ur_sim import SAFETY_EMERGENCY_STOP, URSimProcess
-
     made: dict[str, Any] = {}
     sent: list[JointCommand] = []
 

@@ -1,7 +1,8 @@
 """The hardware layer: backends, the 500 Hz ControlLoop in closed loop, and every fault ending in a stop.
 
 All runs but one use the simulated clock (no sleeping; deterministic). Scenes come from
-``ippo_ctrl.sim.closed_loop.scene_for_seed`` with seeds below 2**31 (training range, never the evaluation seeds).
+``ippo_ctrl.sim.closed_loop.scene_for_seed``: the closed loops reach the five validation scenes of
+``tests.hil_helpers.LOOP_SEEDS``, the fault scenarios one training-range scene (never the evaluation seeds).
 In every fault scenario the same things hold (:func:`assert_stopped_safely`): the run returned (no exception
 escaped), the backend was commanded to stop, every command it accepted is within the controller's limits,
 the arm comes to rest, and the result says why.
@@ -15,7 +16,7 @@ import math
 import numpy as np
 import pytest
 
-from ippo_ctrl.control.controller import Controller, ControllerConfig, JointCommand, RobotState
+from ippo_ctrl.control import Controller, ControllerConfig, JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError, IppoCtrlError
 from ippo_ctrl.hardware import (
     Backend,
@@ -35,9 +36,15 @@ from ippo_ctrl.hardware import (
     RealClock,
     SimulatedClock,
 )
-from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.scene.sampling import START_Q, Scene
-from tests.hil_helpers import FAULT_CYCLE, assert_commands_within_limits, hybrid_controller, scene_on
+from tests.hil_helpers import (
+    FAULT_CYCLE,
+    LOOP_SEEDS,
+    assert_commands_within_limits,
+    clearance_margins,
+    hybrid_controller,
+    scene_on,
+)
 
 #: A realistic mock: 4 ms tracking lag, a cycle of latency each way, noise, 2 % dropped packets.
 REALISTIC = MockConfig(
@@ -88,31 +95,47 @@ def moving_fast(backend: MockBackend) -> bool:
 # -- closed loop ----------------------------------------------------------------------------------------------
 
 
+#: What the measured arm may lose to the realistic mock's lag and noise [m] (the commands keep the clearances).
+LAG_SLACK_M = 1e-3
+
+
+@pytest.mark.parametrize("seed", LOOP_SEEDS)
 @pytest.mark.parametrize("config", [MockConfig(), REALISTIC], ids=["ideal", "realistic"])
-def test_mock_closed_loop_reaches_target_around_obstacles(controller: Controller, scene, config: MockConfig) -> None:
-    collision = CollisionModel(controller.robot, scene.obstacles)
-    clearance: list[float] = []
+def test_mock_closed_loop_reaches_target_around_obstacles(
+    controller: Controller, config: MockConfig, seed: int
+) -> None:
+    scene = scene_on(controller, seed)
+    measured: list[np.ndarray] = []
 
     def watch(cycle: LoopCycle) -> bool:
         if cycle.fresh:
-            clearance.append(collision.min_distance(cycle.state.q))
+            measured.append(np.array(cycle.state.q, dtype=float))
         return False
 
     with MockBackend(START_Q, config) as backend:
         result = make_loop(controller, backend).run(duration_s=4.0, until=watch)
     assert result.outcome == "completed" and result.ok and result.exception is None
     assert result.stats.cycles == 2000 and result.stats.missed_deadlines == 0
-    assert set(result.stats.statuses) <= {"ok", "limited"} and result.stats.statuses.get("limited", 0) > 100
+    assert set(result.stats.statuses) <= {"ok", "limited"}
+    if LOOP_SEEDS[seed]:
+        assert result.stats.statuses.get("limited", 0) > 100  # the filter at work
     error = float(np.linalg.norm(controller.robot.tcp_position(backend.arm.q) - scene.target))
     assert error < 2e-3
-    assert min(clearance) > 0.019  # no contact: the measured arm keeps the 20 mm obstacle clearance (less lag)
+    # No contact: the commands keep every clearance, the measured arm too (less lag and noise, realistic).
+    safety = controller.config.safety
+    sent = clearance_margins(controller.robot, [c.q for c in backend.sent], scene.obstacles, safety)
+    assert min(sent.values()) >= -1e-9, sent
+    arm = clearance_margins(controller.robot, measured, scene.obstacles, safety)
+    assert min(arm.values()) >= (-LAG_SLACK_M if config.time_constant_s else -1e-9), arm
     assert_commands_within_limits(backend.sent, controller.limits, controller.dt_s)
     assert result.stop_sent and result.health is not None and result.health.stops == 1  # a normal end stops too
     if config.drop_probability:
         assert 0 < result.stats.stale_states < 100 and result.stats.max_stale_in_row < 5
 
 
-def test_pybullet_closed_loop_reaches_target_without_contact(controller: Controller, scene) -> None:
+@pytest.mark.parametrize("seed", LOOP_SEEDS)
+def test_pybullet_closed_loop_reaches_target_without_contact(controller: Controller, seed: int) -> None:
+    scene = scene_on(controller, seed)
     contacts: list[bool] = []
     with PyBulletBackend(controller.robot, START_Q, target=scene.target, obstacles=scene.obstacles) as backend:
         assert backend.sim.detect_contacts().any is False
@@ -123,7 +146,8 @@ def test_pybullet_closed_loop_reaches_target_without_contact(controller: Control
         assert result.outcome == "completed" and result.stats.cycles == 2000
         assert float(np.linalg.norm(controller.robot.tcp_position(q) - scene.target)) < 2e-3
         assert len(contacts) == 2000 and not any(contacts)
-        assert result.stats.statuses.get("limited", 0) > 100
+        if LOOP_SEEDS[seed]:
+            assert result.stats.statuses.get("limited", 0) > 100
         assert backend.health().stops == 1 and backend.health().sends == 2000
 
 

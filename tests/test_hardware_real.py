@@ -13,7 +13,7 @@ import os
 import numpy as np
 import pytest
 
-from ippo_ctrl.control.controller import Controller, ControllerConfig
+from ippo_ctrl.control import Controller, ControllerConfig
 from ippo_ctrl.hardware import ControlLoop, URRTDEBackend
 
 HOST = os.environ.get("UR_ROBOT_IP", "")

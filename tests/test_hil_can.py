@@ -13,14 +13,13 @@ import time
 import uuid
 from collections.abc import Iterator
 
+import can  # noqa: F401  (python-can is a core dependency: without it this fails, it does not skip)
 import numpy as np
 import pytest
 
-can = pytest.importorskip("can", reason="python-can is not installed (pip install python-can)")
-
-from hil.can_drives import DriveSim, parse_nodes, transition  # noqa: E402
-from ippo_ctrl.control.controller import JointCommand  # noqa: E402
-from ippo_ctrl.hardware import (  # noqa: E402
+from hil.can_drives import DriveSim, parse_nodes, transition
+from ippo_ctrl.control import Controller, JointCommand
+from ippo_ctrl.hardware import (
     BackendError,
     CANBackend,
     ConnectionLostError,
@@ -29,10 +28,16 @@ from ippo_ctrl.hardware import (  # noqa: E402
     LoopCycle,
     SimulatedClock,
 )
-from ippo_ctrl.hardware import cia402 as c  # noqa: E402
-from ippo_ctrl.robot.collision import CollisionModel  # noqa: E402
-from ippo_ctrl.scene.sampling import START_Q  # noqa: E402
-from tests.hil_helpers import assert_commands_within_limits, hybrid_controller, recording, scene_on  # noqa: E402
+from ippo_ctrl.hardware import cia402 as c
+from ippo_ctrl.scene.sampling import START_Q
+from tests.hil_helpers import (
+    LOOP_SEEDS,
+    assert_commands_within_limits,
+    clearance_margins,
+    hybrid_controller,
+    recording,
+    scene_on,
+)
 
 NODES = (1, 2, 3, 4, 5, 6)
 Q0 = np.array([0.1, -1.2, 1.0, 0.3, 0.2, -0.1])
@@ -251,14 +256,20 @@ def test_connect_without_drives_fails_with_a_clear_error(channel: str) -> None:
 # -- closed loop --------------------------------------------------------------------------------------------
 
 
-def test_closed_loop_reaches_the_target_around_obstacles_over_can(channel: str) -> None:
-    controller = hybrid_controller()
-    scene = scene_on(controller)  # the arm slides along an obstacle at the filter's 20 mm clearance
-    collision = CollisionModel(controller.robot, scene.obstacles)
-    clearance: list[float] = []
+@pytest.fixture(scope="module")
+def controller() -> Controller:
+    return hybrid_controller()
+
+
+@pytest.mark.parametrize("seed", LOOP_SEEDS)
+def test_closed_loop_reaches_the_target_around_obstacles_over_can(
+    controller: Controller, channel: str, seed: int
+) -> None:
+    scene = scene_on(controller, seed)
+    measured: list[np.ndarray] = []
 
     def watch(cycle: LoopCycle) -> bool:
-        clearance.append(collision.min_distance(cycle.state.q))  # the drives' measured positions
+        measured.append(np.array(cycle.state.q, dtype=float))  # the drives' measured positions
         return False
 
     with DriveSim(channel=channel, node_ids=NODES, q0=START_Q, heartbeat_period_s=0.02) as drives:
@@ -275,6 +286,11 @@ def test_closed_loop_reaches_the_target_around_obstacles_over_can(channel: str) 
     assert result.stop_sent and states == ["quick_stop_active"] * 6
     error = float(np.linalg.norm(controller.robot.tcp_position(q) - scene.target))
     assert error < 2e-3
-    assert len(clearance) == 2000 and min(clearance) > 0.019  # around the obstacles, never through them
-    assert result.stats.statuses.get("limited", 0) > 100  # the safety filter was at work
+    # Around the obstacles, never through them: every kind of clearance at the measured positions (which are
+    # the commands to the count resolution).
+    assert len(measured) == 2000
+    margins = clearance_margins(controller.robot, measured, scene.obstacles, controller.config.safety)
+    assert min(margins.values()) >= -1e-5, margins
+    if LOOP_SEEDS[seed]:
+        assert result.stats.statuses.get("limited", 0) > 100  # the safety filter was at work
     assert_commands_within_limits(backend.sent, controller.limits, controller.dt_s)

@@ -3,8 +3,8 @@
 The simulator runs in a child process (:class:`hil.ur_sim.URSimProcess`): ``ur-rtde``'s blocking calls hold
 the GIL, so a simulator thread in the test process would never answer. ``RTDEReceiveInterface`` (1.6.5)
 always dials port 30004, so each run picks a free *loopback address* (127.x.y.z) where 30004 is free. Tests
-that need ``rtde_receive`` skip when it cannot be imported; the control-path tests use a fake control
-interface and always run.
+that need ``rtde_receive`` import it as any dependency (ur-rtde is a core one: without it they fail, they do
+not skip); the control-path tests use a fake control interface.
 """
 
 from __future__ import annotations
@@ -17,9 +17,10 @@ from typing import Any
 
 import numpy as np
 import pytest
+import rtde_receive
 
 from hil.ur_sim import SAFETY_EMERGENCY_STOP, URSimProcess, rtde_type
-from ippo_ctrl.control.controller import JointCommand
+from ippo_ctrl.control import JointCommand
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.hardware import (
     BackendError,
@@ -35,14 +36,6 @@ Q0 = (0.1, -1.2, 1.3, -1.4, -1.5, 0.6)
 Q1 = (0.25, -1.0, 1.1, -1.6, -1.45, 0.7)
 
 
-def _rtde_receive() -> Any:
-    try:
-        import rtde_receive
-    except ImportError as exc:
-        pytest.skip(f"ur-rtde's rtde_receive cannot be imported ({exc}); pip install ur-rtde")
-    return rtde_receive
-
-
 def _wait_for(predicate: Callable[[], bool], timeout_s: float = 3.0) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
@@ -54,7 +47,6 @@ def _wait_for(predicate: Callable[[], bool], timeout_s: float = 3.0) -> bool:
 
 @pytest.fixture(scope="module")
 def sim_process() -> Iterator[URSimProcess]:
-    _rtde_receive()
     with URSimProcess(host=free_loopback_host(), rtde_port=30004, dashboard_port=0, q0=Q0) as sim:
         yield sim
 
@@ -73,7 +65,7 @@ def sim(sim_process: URSimProcess) -> Iterator[URSimProcess]:
 
 @pytest.fixture
 def receiver(sim: URSimProcess) -> Iterator[Any]:
-    rx = _rtde_receive().RTDEReceiveInterface(sim.host, 500.0)
+    rx = rtde_receive.RTDEReceiveInterface(sim.host, 500.0)
     assert _wait_for(lambda: rx.getTimestamp() > 0)
     yield rx
     rx.disconnect()

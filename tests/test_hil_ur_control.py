@@ -7,7 +7,8 @@ dashboard 29999, script 30003). The simulator accepts the URScript that ur-rtde 
 what that script does with the RTDE registers (:class:`hil.ur_sim.ControlScript`); the arm follows servoJ
 with the lag model of :func:`hil.ur_sim.servo_time_constant`.
 
-The loop runs on :class:`~ippo_ctrl.hardware.RealClock` (the RTDE link is real TCP), with a scene from
+The loop runs on :class:`~ippo_ctrl.hardware.RealClock` (the RTDE link is real TCP). The closed loop reaches
+the five validation scenes of ``tests.hil_helpers.LOOP_SEEDS``; the fault scenarios run
 ``ippo_ctrl.sim.closed_loop.scene_for_seed(1008)`` (a seed below 2**31), the arm moving at ~0.8 rad/s when a
 fault is injected (cycle :data:`FAULT_CYCLE`). On a shared 2-core machine cycles can be late and the simulator
 (a Python process) can itself fall behind by a few ms (rarely tens), so the loop tolerates 50 missed deadlines
@@ -26,6 +27,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+import rtde_control  # ur-rtde is a core dependency: without it these tests fail, they do not skip
+import rtde_receive
 
 from hil.ur_sim import (
     CMD_SERVO_STOP,
@@ -40,7 +43,7 @@ from hil.ur_sim import (
     URSimProcess,
     servo_time_constant,
 )
-from ippo_ctrl.control.controller import Controller
+from ippo_ctrl.control import Controller
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.hardware import (
     BackendError,
@@ -55,21 +58,20 @@ from ippo_ctrl.hardware import (
     URRTDEBackend,
     brake_step,
 )
-from ippo_ctrl.robot.collision import CollisionModel
+from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.scene.sampling import START_Q, Scene
 from tests.hil_helpers import (
     FAULT_CYCLE,
+    LOOP_SEEDS,
     UR_RTDE_PORTS,
     assert_commands_within_limits,
+    clearance_margins,
     free_loopback_host,
     hybrid_controller,
     recording,
     scene_on,
     wait_for,
 )
-
-rtde_control = pytest.importorskip("rtde_control", reason="ur-rtde is not installed (pip install ur-rtde)")
-rtde_receive = pytest.importorskip("rtde_receive", reason="ur-rtde is not installed (pip install ur-rtde)")
 
 #: Loop settings for real time on a loaded machine (see the module docs).
 LOOP = LoopConfig(max_missed_in_row=50, max_stale_cycles=50)
@@ -237,17 +239,30 @@ def test_speedj_speedstop_and_the_rtde_watchdog(sim: URSimProcess) -> None:
 # -- URRTDEBackend(control=True) in the loop --------------------------------------------------------------------
 
 
-def test_closed_loop_over_rtde_reaches_the_target_around_obstacles(controller: Controller, scene, sim) -> None:
+#: The closed loop over RTDE ends once the measured TCP has been this close to the target [m] for
+#: :data:`SETTLED_CYCLES` fresh states (or after 6 s): real time is the costly part of these tests.
+SETTLED_M = 5e-4
+SETTLED_CYCLES = 100
+
+
+@pytest.mark.parametrize("seed", LOOP_SEEDS)
+def test_closed_loop_over_rtde_reaches_the_target_around_obstacles(controller: Controller, sim, seed: int) -> None:
+    scene = scene_on(controller, seed)
     backend = RecordingURBackend(sim.host)
     measured: list[np.ndarray] = []
+    near = {"in_row": 0}
+    robot = RobotModel.from_name(controller.robot.urdf_path.stem)  # its own Pinocchio data, not the controller's
 
     def watch(cycle: LoopCycle) -> bool:
         if cycle.fresh:
-            measured.append(np.array(cycle.state.q, dtype=float))
-        return False
+            q = np.array(cycle.state.q, dtype=float)
+            measured.append(q)
+            close = float(np.linalg.norm(robot.tcp_position(q) - scene.target)) < SETTLED_M
+            near["in_row"] = near["in_row"] + 1 if close else 0
+        return near["in_row"] >= SETTLED_CYCLES
 
     try:
-        # 6 s: the scene's reach takes about 2.4 s of cycles, and a loaded machine skips some periods
+        # at most 6 s: the reaches take 1-3 s of cycles, and a loaded machine skips some periods
         result = loop_for(controller, backend).run(duration_s=6.0, until=watch)
         wait_for(lambda: arm_at_rest(sim), what="the arm at rest after the run")
         q_end = np.array(sim.state()[0])  # type: ignore[index]
@@ -256,16 +271,20 @@ def test_closed_loop_over_rtde_reaches_the_target_around_obstacles(controller: C
         backend.close()
 
     delay = sim_delay(sim)
-    assert result.outcome == "completed" and result.ok and result.exception is None, (result.reason, delay)
+    assert result.outcome in ("until", "completed") and result.ok and result.exception is None, (result.reason, delay)
     assert result.stop_sent and result.stop_error == "" and result.health is not None and result.health.stops == 1
-    # 6 s at 500 Hz: every period either ran a cycle or was skipped (a loaded machine skips some)
-    assert result.stats.cycles + result.stats.skipped_periods >= 2990 and result.stats.cycles >= 1500
-    assert result.stats.statuses.get("limited", 0) > 100
+    assert result.stats.cycles >= 500
+    if LOOP_SEEDS[seed]:
+        assert result.stats.statuses.get("limited", 0) > 100
     error = float(np.linalg.norm(controller.robot.tcp_position(q_end) - scene.target))
     assert error < 2e-3, error
-    collision = CollisionModel(controller.robot, scene.obstacles)
-    clearance = min(collision.min_distance(q) for q in measured)
-    assert len(measured) > 1000 and clearance > 0.019, clearance  # the measured arm keeps the clearance (less lag)
+    # The measured arm keeps every clearance, less what the servo lag takes (1 mm); the commands keep all of it.
+    assert len(measured) > 400
+    safety = controller.config.safety
+    arm = clearance_margins(controller.robot, measured, scene.obstacles, safety)
+    assert min(arm.values()) > -1e-3, arm
+    sent = clearance_margins(controller.robot, [c.q for c in backend.sent], scene.obstacles, safety)
+    assert min(sent.values()) >= -1e-9, sent
     assert_commands_within_limits(backend.sent, controller.limits, controller.dt_s)
     # Every accepted command reached the script, once; the arm never hit the joint speed limit.
     assert status["commands"][CMD_SERVOJ] == len(backend.sent)  # type: ignore[index]

@@ -21,6 +21,13 @@ UPPER_LAYERS = ("ippo_ctrl.training", "ippo_ctrl.sim", "ippo_ctrl.hardware", "ip
 #: The core: these packages and modules of ``ippo_ctrl``.
 CORE = ("robot", "scene", "policy", "safety", "control", "__init__.py", "exceptions.py", "_validate.py")
 CORE_SUPPORT = ("_resources.py", "_gymnasium.py")
+#: The imports of an upper layer that the core may make (file, module), each inside one function, with why.
+ALLOWED_UPPER_IMPORTS = {
+    # Policy.make_env rebuilds the env a policy was trained in through the training envs' make_env: imported
+    # inside that method, so that a robot PC without the training extras never runs it.
+    ("ippo_ctrl/policy/policy.py", "ippo_ctrl.training.envs.policy_env"),
+    ("ippo_ctrl/policy/policy.py", "ippo_ctrl.training.envs.policy_env.make_env"),
+}
 
 BLOCK = f"""
 import importlib.abc, sys
@@ -103,9 +110,12 @@ def test_no_core_module_imports_an_upper_layer_or_a_training_package() -> None:
     for path in files:
         if path.name == "_gymnasium.py":  # registers the envs after Gymnasium's import, never imports it
             continue
+        where = path.relative_to(path.parents[2]).as_posix()
         for name in _imported_names(path):
+            if (where, name) in ALLOWED_UPPER_IMPORTS:
+                continue
             if name.split(".")[0] in FORBIDDEN_PACKAGES or name.startswith(UPPER_LAYERS):
-                found.append(f"{path.relative_to(path.parents[2])}: {name}")
+                found.append(f"{where}: {name}")
     assert not found, found
 
 

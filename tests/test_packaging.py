@@ -37,7 +37,27 @@ def test_wheel_contains_the_data_folders(wheel: Path) -> None:
         "ippo_ctrl/robot/model.py",
     ):
         assert path in names
+    for policy in sorted(p.name for p in (REPO / "policies").iterdir() if (p / "config.json").is_file()):
+        for file in ("config.json", "weights.npz"):  # what Policy.from_pretrained reads
+            assert f"ippo_ctrl/_data/policies/{policy}/{file}" in names
+    assert not any("__pycache__" in n or n.startswith(".venv") for n in names)
     assert any(n.endswith("entry_points.txt") for n in names)
+
+
+def test_wheel_metadata_keeps_torch_and_the_simulators_in_the_extras(wheel: Path) -> None:
+    """The core's requirements are the robot PC's; torch, pybullet, mujoco and Gymnasium come with extras."""
+    import ippo_ctrl
+
+    with zipfile.ZipFile(wheel) as zf:
+        (meta,) = [n for n in zf.namelist() if n.endswith(".dist-info/METADATA")]
+        lines = zf.read(meta).decode().splitlines()
+    version = next(line.split(": ", 1)[1] for line in lines if line.startswith("Version: "))
+    assert version == ippo_ctrl.__version__  # pyproject.toml and ippo_ctrl/__init__.py agree
+    requires = [line.split(": ", 1)[1] for line in lines if line.startswith("Requires-Dist: ")]
+    core = {r.split(";")[0].split(">")[0].split("=")[0].split("[")[0].strip() for r in requires if "extra ==" not in r}
+    assert core == {"numpy", "pin", "coal", "daqp", "qpsolvers", "ruckig", "numba", "ur-rtde", "python-can"}
+    extras = {line.split(": ", 1)[1] for line in lines if line.startswith("Provides-Extra: ")}
+    assert {"sim", "train", "baselines", "sweep", "sim2sim", "view", "solvers", "dev", "all"} <= extras
 
 
 def test_installed_wheel_finds_its_robot(wheel: Path, tmp_path: Path) -> None:

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+import pybullet  # the sim extra, part of the development install: without it this fails, it does not skip
 import pytest
 
 from ippo_ctrl.robot import RobotModel
-
-pybullet = pytest.importorskip("pybullet")
 
 
 @pytest.mark.parametrize("name", ["ur5e", "ur5e_2f140"])

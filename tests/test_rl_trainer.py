@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import json
+import math
 import os
 import signal
 import subprocess
@@ -17,7 +20,7 @@ import torch
 from ippo_ctrl import ConfigurationError, InvalidInputError
 from ippo_ctrl.policy.policy import Policy
 from ippo_ctrl.training.rl.config import TrainConfig
-from ippo_ctrl.training.rl.evaluate import THRESHOLDS_MM, EvalConfig, evaluate
+from ippo_ctrl.training.rl.evaluate import THRESHOLDS_MM, VALIDATION_SEED_BASE, EvalConfig, evaluate, run_episodes
 from ippo_ctrl.training.rl.trainer import CHECKPOINT, Trainer
 
 KINEMATIC = {"mode": "kinematic"}
@@ -143,11 +146,25 @@ def test_exported_policy_matches_the_actor_and_checks_its_input(tmp_path: Path) 
     with pytest.raises(InvalidInputError, match="observation must be finite"):
         policy.act(np.full(16, np.nan))
 
-    result = evaluate(policy, EvalConfig(episodes=4), out=tmp_path / "eval", plot_name="tiny")
-    rates = [row["success_rate"] for row in result["thresholds"]]
+    config = EvalConfig(episodes=4, seed=VALIDATION_SEED_BASE)
+    result = evaluate(policy, config, out=tmp_path / "eval", plot_name="tiny")
     assert [row["threshold_mm"] for row in result["thresholds"]] == list(THRESHOLDS_MM)
-    assert rates == sorted(rates)  # a wider threshold never succeeds less
     assert result["episodes"] == 4 and (tmp_path / "eval" / "eval.png").is_file()
+    assert json.loads((tmp_path / "eval" / "eval.json").read_text())["seeds"] == [config.seed, config.seed + 3]
+    # What the figures mean, on thresholds that split these (deterministic) episodes: each episode's closest
+    # approach before any contact, read off its own trace, and a threshold below the closest of all, between
+    # each two and above the farthest; the success rates must then step 0, 1/4, ..., 1. (A 2048-step policy
+    # gets within 100 mm of no target, so on the protocol's thresholds every rate is 0 and says nothing.)
+    episodes = run_episodes(policy, config)
+    assert [ep["seed"] for ep in episodes] == list(range(config.seed, config.seed + 4))
+    closest = sorted(min(ep["errors"][: ep["collision_step"]], default=math.inf) for ep in episodes)
+    assert np.all(np.isfinite(closest)) and np.all(np.diff(closest) > 0), closest
+    cuts = [0.99 * closest[0], *((a + b) / 2 for a, b in itertools.pairwise(closest)), 1.01 * closest[-1]]
+    split = evaluate(policy, dataclasses.replace(config, thresholds_mm=tuple(1000.0 * c for c in cuts)))
+    assert [row["success_rate"] for row in split["thresholds"]] == [0.0, 0.25, 0.5, 0.75, 1.0]
+    final_mm = [1000.0 * ep["errors"][-1] for ep in episodes]
+    assert split["final_error_mm"]["mean"] == pytest.approx(sum(final_mm) / 4, rel=1e-12)
+    assert split["collision_rate"] == sum(ep["collision_step"] is not None for ep in episodes) / 4
 
 
 def test_the_number_of_env_processes_does_not_change_what_is_learned(tmp_path: Path) -> None:

@@ -9,6 +9,7 @@ from ippo_ctrl.exceptions import ConfigurationError, IppoCtrlError
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.safety import (
+    CLEARANCE_BUFFER_M,
     QP,
     SOLVERS,
     Constraint,
@@ -137,22 +138,44 @@ def test_filter_passes_a_safe_request_unchanged() -> None:
     assert res.status == "ok" and res.x is x_ref and res.solve_time_s == 0.0 and res.active == ()
 
 
-def test_filter_limits_an_unsafe_request_and_names_the_constraint() -> None:
+def _obstacle_ahead(gap_m: float) -> tuple[SafetyFilter, np.ndarray, np.ndarray]:
+    """A filter with one obstacle on the tool axis at ``gap_m`` [m] beyond the distance its rows keep
+    (clearance plus buffer), no table and no self pairs; the start pose, and the joint velocity that moves the
+    TCP toward the obstacle at 1 m/s."""
     robot = RobotModel.from_name("ur5e")
     q = np.array(START_Q)
     pose = robot.tcp_pose(q)
-    axis = pose[:3, 2]  # the tool points along its z axis
-    obstacle = Sphere(pose[:3, 3] + 0.1 * axis, 0.025)
-    f = _filter([obstacle])
-    # The joint velocity that moves the TCP toward the obstacle at 0.5 m/s.
-    J = robot.frame_jacobian(q, robot.tcp_frame)[:3]
-    x_ref = np.linalg.pinv(J) @ (0.5 * axis)
-    res = f.filter(_state(q), x_ref * 1e-4 / np.max(np.abs(x_ref)))
-    assert res.status == "ok"  # tiny request: fine
-    far = f.filter(MotionState(q, x_ref, np.zeros(6)), x_ref)
-    assert far.status in ("limited", "infeasible")
-    if far.status == "limited":
-        assert "obstacle" in far.active or "jerk" in far.active
+    axis, tcp = pose[:3, 2], pose[:3, 3]  # the tool points along its z axis
+
+    def model(s: float) -> CollisionModel:
+        return CollisionModel(robot, [Sphere(tcp + s * axis, 0.025)], table=None, self_collision=False)
+
+    target = SafetyConfig().obstacle_clearance_m + CLEARANCE_BUFFER_M + gap_m
+    offset = 0.1 - model(0.1).min_distance(q)  # the distance falls one for one as the sphere slides in
+    collision = model(target + offset)
+    assert collision.min_distance(q) == pytest.approx(target, abs=1e-9)
+    toward = np.linalg.pinv(robot.frame_jacobian(q, robot.tcp_frame)[:3]) @ axis
+    return SafetyFilter(robot, collision, robot.limits, SafetyConfig()), q, toward
+
+
+def test_filter_limits_an_unsafe_request_and_names_the_constraint() -> None:
+    """At rest 0.1 mm outside the obstacle rows' clearance, a small request toward the obstacle (well inside
+    the joint box) breaks an obstacle row and x = 0 keeps every row: the QP is feasible and the request is
+    not, so ``limited`` is the only right answer, and only an obstacle row can bind (the projection of a
+    point inside the box that no joint bound reaches)."""
+    f, q, toward = _obstacle_ahead(1e-4)
+    rest = _state(q)
+    x_ref = toward * 2e-4 / np.max(np.abs(toward))  # half the jerk limit's 4e-4 rad/s from rest
+    st = f.stack(rest)
+    assert float(np.max(st.G @ x_ref - st.h)) > 1e-3  # the request breaks an obstacle row ...
+    assert np.all(x_ref > st.lb + 1e-4) and np.all(x_ref < st.ub - 1e-4)  # ... well inside the joint box
+    assert st.admits(np.zeros(6))  # standing still is safe: the QP has a solution
+    assert f.filter(rest, x_ref * 1e-3).status == "ok"  # a tiny request passes
+    res = f.filter(rest, x_ref)
+    assert res.status == "limited"
+    assert res.active == ("obstacle",)
+    assert float(np.max(st.G @ res.x - st.h)) == pytest.approx(0.0, abs=1e-9)  # on an obstacle row: kept, binding
+    assert np.all(res.x > st.lb) and np.all(res.x < st.ub)
 
 
 def test_filter_reports_an_obstacle_inside_the_clearance() -> None:
@@ -222,10 +245,29 @@ def test_filter_with_a_task_term_keeps_the_stack_rows() -> None:
     pure = build_qp([], np.zeros(6), task=task)
     np.testing.assert_array_equal(qp.P, pure.P)
     np.testing.assert_array_equal(qp.c, pure.c)
-    moving = MotionState(q, np.linalg.pinv(J) @ np.array([0.0, 0.0, 0.5]), np.zeros(6))  # toward the obstacle
-    res = f.filter(moving, moving.qd, task=task)  # the nominal QP is infeasible: the soft-lead retry runs
-    assert "relaxed" in res.active
-    assert res.status == "limited" or res.x is None
+
+
+def test_filter_brakes_with_soft_lead_rows_when_the_nominal_qp_is_infeasible() -> None:
+    """Approaching an obstacle at 0.1 m/s, 12 mm outside its rows' clearance: one lead row cannot be met
+    anywhere in the joint box (its smallest value there exceeds its bound: the nominal QP is infeasible),
+    while a corner of the box keeps every damper row (the retry with soft lead rows is feasible). So
+    ``limited`` with ``relaxed`` is the only right answer, with the obstacle among the binding constraints,
+    with and without a task term."""
+    f, q, toward = _obstacle_ahead(0.012)
+    moving = MotionState(q, 0.1 * toward, np.zeros(6))
+    st = f.stack(moving)
+    G, h, lead = st.G, st.h, st.lead
+    smallest = np.minimum(G * st.lb, G * st.ub).sum(axis=1)  # each row's minimum over the box
+    assert np.any(smallest[lead] > h[lead] + 1e-3)  # a lead row no x in the box keeps
+    corner = np.where(G[~lead].sum(axis=0) > 0, st.lb, st.ub)  # the corner that closes the pair least
+    assert np.all(G[~lead] @ corner <= h[~lead])  # keeps every damper row
+    J = f.robot.frame_jacobian(q, f.robot.tcp_frame)[:3]
+    for task in (None, TaskTerm(J, np.array([0.0, 0.0, 0.1]), 100.0)):
+        res = f.filter(moving, moving.qd, task=task)
+        assert res.status == "limited", res.message
+        assert "relaxed" in res.active and "obstacle" in res.active
+        assert np.all(G[~lead] @ res.x <= h[~lead] + 1e-6)  # the damper rows stayed hard
+        assert np.all(res.x >= st.lb - 1e-12) and np.all(res.x <= st.ub + 1e-12)
 
 
 def test_a_fallback_task_joins_the_objective_only_when_the_request_is_blocked() -> None:

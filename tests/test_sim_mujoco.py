@@ -1,24 +1,24 @@
 """MuJoCo built from the same URDF puts every link frame where Pinocchio does, its servos hold and track, and
-the hybrid Controller reaches a seeded target in it (ippo_ctrl.sim.MuJoCoSim, ippo_ctrl.sim.sim_to_sim).
+the hybrid Controller reaches seeded targets in it (ippo_ctrl.sim.MuJoCoSim, ippo_ctrl.sim.sim_to_sim).
 
-Seeds are below 2**31 (training range), never the evaluation seeds the benchmark scores.
+The closed loop reaches the five validation scenes of ``tests.hil_helpers.LOOP_SEEDS``; the Sim-to-Sim check
+runs a training-range scene. Never the evaluation seeds the benchmark scores.
 """
 
 from __future__ import annotations
 
+import mujoco  # noqa: F401  (the sim extra, part of the development install: without it this fails, no skip)
 import numpy as np
 import pytest
 
+from ippo_ctrl.control import Controller, ControllerConfig
+from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.robot import RobotModel
 from ippo_ctrl.scene.sampling import START_Q
-
-pytest.importorskip("mujoco")
-
-from ippo_ctrl.control.controller import Controller, ControllerConfig
-from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.sim import MuJoCoSim, MuJoCoSimConfig
 from ippo_ctrl.sim.closed_loop import ClosedLoopConfig, scene_for_seed
 from ippo_ctrl.sim.sim_to_sim import MuJoCoClosedLoop
+from tests.hil_helpers import LOOP_SEEDS, clearance_margins
 
 
 @pytest.mark.parametrize("name", ["ur5e", "ur5e_2f140"])
@@ -92,16 +92,31 @@ def test_config_is_validated() -> None:
         sim.step(-1)
 
 
-def test_hybrid_reaches_2_mm_in_mujoco() -> None:
-    """Seed 1008 (as tests/test_closed_loop.py in PyBullet): the hybrid controller ends within 2 mm in MuJoCo."""
+@pytest.fixture(scope="module")
+def mujoco_loop():
     controller = Controller.from_pretrained("ur5e_reach_obstacles", config=ControllerConfig(mode="hybrid"))
     with MuJoCoClosedLoop(controller, ClosedLoopConfig(duration_s=4.0)) as loop:
-        result = loop.run(scene_for_seed(1008, loop.robot), seed=1008)
+        yield loop
+
+
+@pytest.mark.parametrize("seed", LOOP_SEEDS)
+def test_hybrid_reaches_2_mm_in_mujoco(mujoco_loop: MuJoCoClosedLoop, seed: int) -> None:
+    """The hybrid controller ends within 2 mm in MuJoCo (as on the hardware backends); its commands keep every
+    clearance, and so do the simulated joints, less 1 mm of tracking."""
+    scene = scene_for_seed(seed, mujoco_loop.robot)
+    result = mujoco_loop.run(scene, seed=seed)
     assert result.success[2.0] and result.success[50.0]
     assert result.final_error_m < 2e-3
     assert result.stop_reason == "" and set(result.statuses) <= {"ok", "limited"}
+    if LOOP_SEEDS[seed]:
+        assert result.statuses.get("limited", 0) > 100
     assert result.tracking_ok and result.max_tracking_gap_rad < 5e-3
     assert result.trace.t_s.size == 2000 and not result.contact
+    safety = mujoco_loop.controller.config.safety
+    sent = clearance_margins(mujoco_loop.robot, result.trace.q_cmd, scene.obstacles, safety)
+    assert min(sent.values()) >= -1e-9, sent
+    arm = clearance_margins(mujoco_loop.robot, result.trace.q, scene.obstacles, safety)
+    assert min(arm.values()) > -1e-3, arm
 
 
 def test_hybrid_final_error_matches_pybullet_on_a_scene() -> None:

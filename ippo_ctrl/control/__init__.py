@@ -1,6 +1,9 @@
-"""The control cycle: :class:`Controller` (policy, smoothing, hybrid task term, safety filter, final guard)
-and the Ruckig :class:`~ippo_ctrl.control.smoothing.Smoother`."""
+"""The control cycle: :class:`Controller` (policy, smoothing, hybrid task term, safety filter, final guard), its
+:class:`ControllerConfig`, what goes in and out of a cycle (:class:`RobotState`, :class:`JointCommand`,
+:class:`Diagnostics`) and the Ruckig :class:`~ippo_ctrl.control.smoothing.Smoother`."""
 
-from ippo_ctrl.control.controller import Controller, ControllerConfig, Diagnostics, JointCommand, RobotState
+from ippo_ctrl.control.config import ControllerConfig
+from ippo_ctrl.control.controller import Controller
+from ippo_ctrl.control.types import Diagnostics, JointCommand, RobotState
 
 __all__ = ["Controller", "ControllerConfig", "Diagnostics", "JointCommand", "RobotState"]

@@ -5,10 +5,14 @@ One cycle of :meth:`Controller.step`, in order:
 1. **Input checks.** The measured :class:`RobotState` must be finite, of shape (nq,), and within
    ``tracking_tolerance_rad`` of the last command; the target must lie outside every obstacle's clearance.
    A failure starts a controlled stop with the reason in ``diagnostics.reason``.
-2. **Policy** (at the rate it was trained at, 1 / ``env_kwargs["dt_s"]``: 20 Hz for the shipped envs): the
-   observation from :class:`~ippo_ctrl.policy.features.Features` at the last command, the deterministic action, and
-   the joint target exactly as ``ippo_ctrl.training.envs.reach`` maps it (``"delta"``: ``q + max_delta_rad a``;
-   ``"absolute"``: ``a`` approached at the speed limit; clipped to the joint range).
+2. **Policy** (at the rate it was trained at, 1 / ``spec.action.dt_s``: 20 Hz for the shipped policies): the
+   observation from :class:`~ippo_ctrl.policy.features.Features` at the last command, laid out by the policy's
+   :class:`~ippo_ctrl.policy.spec.ObservationSpec` (nearest obstacles first, empty slots padded), the
+   deterministic action, and its joint target by the policy's :class:`~ippo_ctrl.policy.action.ActionSpec`,
+   the mapping the training env uses (``"delta"``: ``q + max_delta_rad a``; ``"absolute"``: ``a`` approached
+   at the speed limit; clipped to the joint range less ``position_margin_rad``). A policy with a clearance
+   layer (``ur5e_reach_obstacles``) gets the layer's obstacle rows, which its observation gives; the table and
+   self pairs, which the layer would query again, are the safety filter's (step 4).
 3. **Smoothing**: one Ruckig cycle toward that target (:class:`~ippo_ctrl.control.smoothing.Smoother`), jerk-limited.
    In ``"hybrid"`` mode, within ``hybrid_radius_m`` of the target (with hysteresis), and for the rest of the
    reach once the policy has stalled (the TCP no ``stall_progress_m`` closer in ``stall_s``), a model-based
@@ -29,84 +33,34 @@ position-streaming interface (``servoj``) expects.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Any, NamedTuple
 
 import numpy as np
 
 from ippo_ctrl import _validate
+from ippo_ctrl.control.config import ControllerConfig
 from ippo_ctrl.control.smoothing import Smoother
+from ippo_ctrl.control.types import Diagnostics, JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError, IppoCtrlError
-from ippo_ctrl.policy.features import BASE_NAMES, GEOMETRY_VALUES, OBSTACLE_FEATURES, Features, values_per_obstacle
+from ippo_ctrl.policy.action import ActionSpec
+from ippo_ctrl.policy.clearance import ClearanceLayer
+from ippo_ctrl.policy.features import Features
 from ippo_ctrl.policy.policy import Policy
+from ippo_ctrl.policy.spec import REMEDY, ObservationSpec, check_match
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import JointLimits, RobotModel
-from ippo_ctrl.safety import MotionState, SafetyConfig, SafetyFilter, TaskTerm
+from ippo_ctrl.safety import MotionState, SafetyFilter, TaskTerm
 from ippo_ctrl.safety._kernels import advance, max_abs_diff, within_limits
 from ippo_ctrl.scene.sampling import START_Q
 from ippo_ctrl.scene.shapes import Sphere
 
-MODES = ("policy", "hybrid")
-STATUSES = ("ok", "limited", "stopping", "stopped", "fault")
 #: Relative slack of the final guard's limit checks (floating-point rounding only).
 GUARD_RTOL = 1e-9
 #: In hybrid mode the task term, once leading, hands back to the policy beyond this many hybrid radii.
 HYBRID_EXIT_FACTOR = 2.0
-
-
-class RobotState(NamedTuple):
-    """The measured robot state.
-
-    Attributes:
-        q: Joint positions [rad], shape (nq,).
-        qd: Joint velocities [rad/s], shape (nq,).
-        t: Time stamp [s].
-    """
-
-    q: Any
-    qd: Any
-    t: float = 0.0
-
-
-class Diagnostics(NamedTuple):
-    """What happened in one cycle.
-
-    Attributes:
-        min_clearance_m: Smallest signed distance over all pairs at the outgoing command [m] (``inf`` unknown).
-        active: Labels of the binding constraints (``"position"``, ``"obstacle"``, ``"table"``, ...).
-        solve_time_s: QP solve time [s] (0 when none was needed).
-        reason: Why the controller is stopping or stopped ('' when running).
-        policy_queried: Whether the policy ran in this cycle.
-    """
-
-    min_clearance_m: float
-    active: tuple[str, ...]
-    solve_time_s: float
-    reason: str
-    policy_queried: bool
-
-
-class JointCommand(NamedTuple):
-    """The command for one cycle.
-
-    Attributes:
-        q: Joint positions [rad], shape (nq,).
-        qd: Joint velocities [rad/s], shape (nq,).
-        qdd: Joint accelerations [rad/s^2], shape (nq,).
-        status: ``"ok"`` (the smoothed policy command, unchanged), ``"limited"`` (changed by the filter),
-            ``"stopping"`` (controlled stop under way), ``"stopped"`` (at rest) or ``"fault"`` (the stop
-            itself failed the final guard).
-        diagnostics: See :class:`Diagnostics`.
-    """
-
-    q: np.ndarray
-    qd: np.ndarray
-    qdd: np.ndarray
-    status: str
-    diagnostics: Diagnostics
 
 
 def _next(cmd: MotionState, x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -115,132 +69,63 @@ def _next(cmd: MotionState, x: np.ndarray, dt: float) -> tuple[np.ndarray, np.nd
     return q, x, qdd
 
 
-def _check_number(value: object, name: str, low: float = 0.0, high: float = math.inf, open_low: bool = True) -> None:
-    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
-    ok = ok and (value > low if open_low else value >= low) and value <= high
-    if not ok:
-        bound = f"in ({low}, {high}]" if open_low else f"in [{low}, {high}]"
-        raise ConfigurationError(f"ControllerConfig.{name} must be a finite number {bound}. Got: {value!r}")
-
-
-@dataclass(frozen=True)
-class ControllerConfig:
-    """Configuration of :class:`Controller`.
-
-    Attributes:
-        control_rate_hz: Control rate [Hz]; 500 (the UR e-Series servo rate). ``safety.dt_s`` must match.
-        policy_rate_hz: Policy rate [Hz]; ``None`` takes the rate the policy was trained at
-            (1 / ``env_kwargs["dt_s"]``, 20 Hz by default). ``control_rate_hz / policy_rate_hz`` must be whole.
-        mode: ``"policy"`` (the paper's setting) or ``"hybrid"`` (differential IK near the target).
-        velocity_scale, acceleration_scale, jerk_scale: Fractions (0, 1] of the robot's limits to enforce.
-        safety: Clearances [m], influence distance [m], margins and QP solver (:class:`SafetyConfig`).
-        tracking_tolerance_rad: Largest gap between the measured position and the last command [rad].
-        hybrid_radius_m: The task term takes over within this TCP distance to the target [m] and keeps the lead
-            until the TCP is ``HYBRID_EXIT_FACTOR`` times as far (hysteresis: no chattering at the boundary
-            where the policy and the task term disagree).
-        task_gain_per_s: Desired TCP velocity ``v = k (p_t - p_e)`` [1/s] of the task term.
-        task_speed_m_s: Cap on that velocity [m/s]; 0.25, the default tool speed of UR's ``movel``. With the
-            0.1 m/s used before, the reaches that slide along an obstacle took 10.7-10.9 s (two of the 200
-            closed-loop scenes).
-        task_damping: Damping ``lambda`` of the task term's least squares [m] (robust near singularities).
-        task_weight: Weight [(s/m)^2] of the task in the safety filter's objective when the task's own joint
-            velocity is blocked (against 1 [(s/rad)^2] on the distance to that velocity): high, so that the
-            filter trades the task's least-squares joint motion for any safe one that still moves the TCP
-            toward the target; 0: the plain projection of the task's joint velocity.
-        stall_s: Hybrid mode: when the TCP has not come ``stall_progress_m`` closer to the target for this
-            long [s], the policy has stalled (typically held by the safety filter in front of an obstacle)
-            and the task term leads for the rest of the reach, wherever the TCP is; ``None``: never.
-        stall_progress_m: The progress [m] that counts as not stalled.
-        far_distance_m: The ``d_obs`` value given to the policy for obstacle slots left empty [m] (with the
-            ``"geometry"`` obstacle features, such a slot's obstacle sits this far above the TCP and the arm).
-    """
-
-    control_rate_hz: float = 500.0
-    policy_rate_hz: float | None = None
-    mode: str = "policy"
-    velocity_scale: float = 1.0
-    acceleration_scale: float = 1.0
-    jerk_scale: float = 1.0
-    safety: SafetyConfig = field(default_factory=SafetyConfig)
-    tracking_tolerance_rad: float = 0.05
-    hybrid_radius_m: float = 0.05
-    task_gain_per_s: float = 5.0
-    task_speed_m_s: float = 0.25
-    task_damping: float = 0.02
-    task_weight: float = 100.0
-    stall_s: float | None = 1.0
-    stall_progress_m: float = 0.005
-    far_distance_m: float = 1.0
-
-    def __post_init__(self) -> None:
-        _check_number(self.control_rate_hz, "control_rate_hz")
-        if self.policy_rate_hz is not None:
-            _check_number(self.policy_rate_hz, "policy_rate_hz", high=self.control_rate_hz)
-        if self.mode not in MODES:
-            raise ConfigurationError(f"ControllerConfig.mode must be one of {', '.join(MODES)}. Got: {self.mode!r}")
-        for name in ("velocity_scale", "acceleration_scale", "jerk_scale"):
-            _check_number(getattr(self, name), name, high=1.0)
-        for name in ("tracking_tolerance_rad", "hybrid_radius_m", "task_gain_per_s", "task_speed_m_s"):
-            _check_number(getattr(self, name), name)
-        _check_number(self.task_damping, "task_damping")
-        _check_number(self.task_weight, "task_weight", open_low=False)
-        if self.stall_s is not None:
-            _check_number(self.stall_s, "stall_s")
-        _check_number(self.stall_progress_m, "stall_progress_m")
-        _check_number(self.far_distance_m, "far_distance_m")
-        if not isinstance(self.safety, SafetyConfig):
-            raise ConfigurationError(f"ControllerConfig.safety must be a SafetyConfig. Got: {self.safety!r}")
-        if abs(self.safety.dt_s * self.control_rate_hz - 1.0) > 1e-9:
-            raise ConfigurationError(
-                f"ControllerConfig.safety.dt_s must be 1 / control_rate_hz = {1 / self.control_rate_hz} s. "
-                f"Got: {self.safety.dt_s}"
-            )
-
-
 class Controller:
     """A policy behind the safety filter and the smoother.
 
     Args:
         policy: The deployable policy (:class:`~ippo_ctrl.policy.policy.Policy`); any policy, even a random one.
-        robot: The kinematic model (default: the robot the policy was trained on, ``env_kwargs["robot"]``, else
-            ``"ur5e"``); its TCP is the end-effector of the policy's observation.
+        robot: The kinematic model; default: the robot the policy was trained on (``spec.observation.robot``),
+            whose TCP is the end-effector of the policy's observation.
         config: See :class:`ControllerConfig`; inconsistent settings raise :class:`ConfigurationError` here.
+        allow_mismatch: Run the policy on a robot or TCP other than its own with a warning, instead of
+            raising :class:`~ippo_ctrl.policy.spec.PolicyMismatchError`.
 
     Raises at construction, never in :meth:`step`: bad input there becomes a controlled stop. The one
     exception is the very first :meth:`step`, which raises :class:`InvalidInputError` on a non-finite or
     wrongly shaped state because there is no motion yet to stop.
     """
 
-    def __init__(self, policy: Policy, robot: RobotModel | None = None, config: ControllerConfig | None = None) -> None:
+    def __init__(
+        self,
+        policy: Policy,
+        robot: RobotModel | None = None,
+        config: ControllerConfig | None = None,
+        *,
+        allow_mismatch: bool = False,
+    ) -> None:
         self.config = config = ControllerConfig() if config is None else config
         if not isinstance(config, ControllerConfig):
             raise ConfigurationError(f"config must be a ControllerConfig. Got: {type(config).__name__}")
+        spec = policy.spec.observation
         if robot is None:
-            robot = RobotModel.from_name(str(policy.env_kwargs.get("robot", "ur5e")))
+            robot = RobotModel.from_name(spec.robot)
+        # A shipped robot's URDF is named after it (RobotModel.from_name).
+        differences = [
+            f"{label} {theirs!r} (the policy's: {mine!r})"
+            for label, theirs, mine in (
+                ("robot", robot.urdf_path.stem, spec.robot),
+                ("TCP frame", robot.tcp_frame, spec.tcp_frame),
+            )
+            if theirs != mine
+        ]
+        check_match(differences, "the Controller's robot", REMEDY, allow_mismatch)
         self.robot = robot
         self.policy = policy
         nq = robot.nq
         if policy.action_size != nq:
             raise ConfigurationError(f"policy action_size must be {nq} (one per joint). Got: {policy.action_size}")
-        kwargs = policy.env_kwargs
-        self._obstacle_features = str(kwargs.get("obstacle_features", "distance"))
-        if self._obstacle_features not in OBSTACLE_FEATURES:
-            raise ConfigurationError(
-                f"policy obstacle_features must be one of {', '.join(OBSTACLE_FEATURES)}. "
-                f"Got: {self._obstacle_features!r}"
-            )
-        per_obstacle = values_per_obstacle(self._obstacle_features)
-        extra = policy.observation_size - len(BASE_NAMES)
-        if extra < 0 or extra % per_obstacle:
-            raise ConfigurationError(
-                f"policy observation_size must be {len(BASE_NAMES)} + {per_obstacle} per obstacle "
-                f"(obstacle_features {self._obstacle_features!r}). Got: {policy.observation_size}"
-            )
-        self._obstacle_slots = extra // per_obstacle
-        self._action_mode = policy.action_mode
-        if self._action_mode not in ("delta", "absolute"):
-            raise ConfigurationError(f"policy action_mode must be delta or absolute. Got: {self._action_mode!r}")
-        policy_dt = float(kwargs.get("dt_s", 0.05))
+        #: The observation the policy gets (its spec, with ``config.far_distance_m`` for empty slots if set).
+        self.observation_spec: ObservationSpec = (
+            spec if config.far_distance_m is None else dataclasses.replace(spec, far_distance_m=config.far_distance_m)
+        )
+        #: How the policy's action becomes a joint target.
+        self.action_spec: ActionSpec = policy.spec.action
+        layer = policy.clearance_layer
+        #: The policy's clearance layer as the controller applies it: the obstacles' rows alone, which the
+        #: observation gives; the table and self pairs are the safety filter's (the same pairs, kept every
+        #: cycle), so the layer does not query them again. None for a policy without a layer.
+        self.clearance_layer: ClearanceLayer | None = None if layer is None else dataclasses.replace(layer, robot="")
+        policy_dt = self.action_spec.dt_s
         policy_rate = config.policy_rate_hz if config.policy_rate_hz is not None else 1.0 / policy_dt
         ratio = config.control_rate_hz / policy_rate
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
@@ -249,11 +134,6 @@ class Controller:
                 f"Got: {config.control_rate_hz} / {policy_rate}"
             )
         self.policy_period = round(ratio)  # control cycles per policy query
-        self._policy_dt = policy_dt
-        self._max_delta = float(kwargs.get("max_delta_rad", 0.1))
-        bound = 1.0 if self._action_mode == "delta" else float(kwargs.get("a_max_rad", 3.14))
-        self._a_low = np.asarray(policy.meta.get("action_low", [-bound] * nq), dtype=float)
-        self._a_high = np.asarray(policy.meta.get("action_high", [bound] * nq), dtype=float)
 
         base = robot.limits
         self.limits = JointLimits(
@@ -269,7 +149,7 @@ class Controller:
         self._q_low = self.limits.lower + margin
         self._q_high = self.limits.upper - margin
         self.collision = CollisionModel(robot)
-        self.features = Features(robot, self.collision if self._obstacle_slots > 0 else None, self._obstacle_features)
+        self.features = Features(robot, self.collision if spec.n_obstacles else None, spec.obstacle_features)
         self.safety_filter = SafetyFilter(robot, self.collision, self.limits, config.safety)
         self.smoother = Smoother(self.limits, self.dt_s)
         self._tcp_id = robot.model.getFrameId(robot.tcp_frame)
@@ -280,13 +160,22 @@ class Controller:
         self._target: np.ndarray | None = None
         self._scene_issue = self._scene_problem()
         self.reset()
+        # The policy checks that an observation describes its robot's TCP (forward kinematics); here, once,
+        # on one of this controller's, so that its first query runs the network alone.
+        q0 = np.clip(np.array(START_Q, dtype=float), self.limits.lower, self.limits.upper)
+        policy.check_observation(self._observation(q0, robot.tcp_position(q0)), allow_mismatch)
 
     @classmethod
     def from_pretrained(
-        cls, name: str, robot: RobotModel | None = None, config: ControllerConfig | None = None
+        cls,
+        name: str,
+        robot: RobotModel | None = None,
+        config: ControllerConfig | None = None,
+        *,
+        allow_mismatch: bool = False,
     ) -> Controller:
         """A controller around a policy shipped in ``policies/<name>/`` (``ur5e_reach``, ``ur5e_reach_obstacles``)."""
-        return cls(Policy.from_pretrained(name), robot, config)
+        return cls(Policy.from_pretrained(name), robot, config, allow_mismatch=allow_mismatch)
 
     # -- scene -----------------------------------------------------------------------------------------------
 
@@ -434,8 +323,8 @@ class Controller:
         queried = self._cycle % self.policy_period == 0 or self._q_target is None
         if queried:
             prepared = self._prepared
-            obs = prepared[1] if prepared is not None and prepared[0] is cmd else self._observation(cmd.q)
-            action = self.policy.act(obs)
+            obs = prepared[1] if prepared is not None and prepared[0] is cmd else self._observation(cmd.q, self._target)
+            action = self._act(obs)
             if not math.isfinite(sum(action.tolist())):
                 self._stop_reason = f"policy output is not finite: {action.tolist()}"
                 return self._brake(cmd, ())
@@ -478,7 +367,9 @@ class Controller:
         self._cmd = out
         # Spread a query's work over two cycles: the observation now (set_target, set_obstacles and reset
         # drop it), the policy next cycle.
-        self._prepared = (out, self._observation(out.q)) if self._cycle % self.policy_period == 0 else None
+        self._prepared = (
+            (out, self._observation(out.q, self._target)) if self._cycle % self.policy_period == 0 else None
+        )
         diag = Diagnostics(clearance, result.active, result.solve_time_s, "", queried)
         return JointCommand(out.q, out.qd, out.qdd, status, diag)
 
@@ -501,36 +392,22 @@ class Controller:
         damping = self.config.task_damping**2 * np.eye(3)
         return jac.T @ np.linalg.solve(jac @ jac.T + damping, task.velocity)
 
-    def _observation(self, q: np.ndarray) -> np.ndarray:
-        obs = self.features(q, self._target)
-        slots = self._obstacle_slots
-        if slots == 0:
-            return obs
-        nb = len(BASE_NAMES)
-        n = len(self.collision.obstacles)
-        base, d_obs = obs[:nb], obs[nb : nb + n]
-        # More obstacles than the policy was trained with: it sees the nearest; fewer: the rest are far away.
-        order = np.argsort(d_obs, kind="stable")[:slots]
-        far = self.config.far_distance_m
-        d = np.full(slots, far)
-        d[: order.shape[0]] = d_obs[order]
-        if self._obstacle_features == "distance":
-            return np.concatenate([base, d])
-        geometry = np.zeros((slots, GEOMETRY_VALUES))  # "gradient": an empty slot's distance does not change
-        if self._obstacle_features == "geometry":
-            geometry[:, 2] = geometry[:, 5] = far  # an empty slot: an obstacle far above the arm and the TCP
-        geometry[: order.shape[0]] = obs[nb + n :].reshape(n, GEOMETRY_VALUES)[order]
-        return np.concatenate([base, d, geometry.ravel()])
+    def _observation(self, q: np.ndarray, target: np.ndarray | None) -> np.ndarray:
+        """The policy's observation at joint positions ``q`` [rad] for ``target`` [m] and the obstacles now:
+        the features laid out in the policy's slots (the nearest obstacles first, empty slots padded)."""
+        return self.observation_spec.arrange(self.features(q, target), len(self.collision.obstacles))
+
+    def _act(self, obs: np.ndarray) -> np.ndarray:
+        """The policy's action for ``obs``: its network's, through :attr:`clearance_layer` when it has one."""
+        layer = self.clearance_layer
+        if layer is None:
+            return self.policy.act(obs)
+        return layer.apply(obs, self.policy.act_network(obs))
 
     def _joint_target(self, q: np.ndarray, action: np.ndarray) -> np.ndarray:
-        """The joint target [rad] of an action, as ``ippo_ctrl.training.envs.reach.UR5eReachEnv.step`` computes it."""
-        a = np.minimum(np.maximum(action, self._a_low), self._a_high)
-        if self._action_mode == "delta":
-            dq = self._max_delta * a
-        else:
-            step_limit = self.robot.limits.velocity * self._policy_dt
-            dq = np.minimum(np.maximum(a - q, -step_limit), step_limit)
-        return np.minimum(np.maximum(q + dq, self._q_low), self._q_high)
+        """The joint target [rad] of ``action`` at ``q`` [rad] (:meth:`ActionSpec.joint_target`), within the
+        joint range less ``position_margin_rad``."""
+        return self.action_spec.joint_target(q, action, self._q_low, self._q_high, self.robot.limits.velocity)
 
     def _brake(self, cmd: MotionState, active: tuple[str, ...]) -> JointCommand:
         """One cycle of the controlled stop from the last command (status stopping, stopped or fault)."""

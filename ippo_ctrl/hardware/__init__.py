@@ -1,4 +1,4 @@
-"""Hardware: the only part of ippo-ctrl that talks to robots (see DESIGN.md, "Import rules").
+"""Hardware: the only part of ippo-ctrl that talks to robots (see ARCHITECTURE.md, "Import rules").
 
 * :class:`Backend`: the interface every robot implements (connect, read_state, send, stop, close, health);
 * :class:`MockBackend`: an in-memory arm with tracking lag, latency, noise, dropped packets and faults;

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ippo_ctrl.control.controller import JointCommand, RobotState
+from ippo_ctrl.control import JointCommand, RobotState
 from ippo_ctrl.hardware.errors import BackendError
 
 #: Fault flags a backend may report in :attr:`BackendHealth.faults`.

@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from ippo_ctrl.control.controller import JointCommand, RobotState
+from ippo_ctrl.control import JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.hardware import cia402 as c
 from ippo_ctrl.hardware.backend import Backend, BackendHealth

@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from ippo_ctrl.control.controller import JointCommand, RobotState
+from ippo_ctrl.control import JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.robot.model import JointLimits
 

@@ -42,7 +42,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ippo_ctrl.control.controller import Controller, JointCommand, RobotState
+from ippo_ctrl.control import Controller, JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.hardware.backend import Backend, BackendHealth
 from ippo_ctrl.hardware.clock import Clock, RealClock

@@ -44,7 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ippo_ctrl.control.controller import JointCommand, RobotState
+from ippo_ctrl.control import JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.hardware.backend import Backend, BackendHealth, brake_step
 from ippo_ctrl.hardware.errors import BackendError, ConnectionLostError, ProtectiveStopError

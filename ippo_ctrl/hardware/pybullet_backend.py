@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ippo_ctrl.control.controller import JointCommand, RobotState
+from ippo_ctrl.control import JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError, IppoCtrlError
 from ippo_ctrl.hardware.backend import Backend, BackendHealth, brake_step
 from ippo_ctrl.hardware.errors import BackendError, ConnectionLostError

@@ -64,7 +64,12 @@ class ActionSpec:
         return 1.0 if self.mode == "delta" else self.a_max_rad
 
     def joint_target(
-        self, q: np.ndarray, action: np.ndarray, lower: np.ndarray, upper: np.ndarray, velocity: np.ndarray
+        self,
+        q: np.ndarray,
+        action: np.ndarray,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        velocity: np.ndarray | None = None,
     ) -> np.ndarray:
         """The joint target [rad] of ``action`` at joint positions ``q`` [rad].
 
@@ -72,13 +77,16 @@ class ActionSpec:
             q: Joint positions, shape (nq,) or (n, nq) for n at once (row by row the same values).
             action: The action, the shape of ``q``; clipped to ``[-bound, bound]``.
             lower, upper: The joint target's range [rad], shape (nq,).
-            velocity: Joint speed limits [rad/s], shape (nq,) (the absolute mode's step is ``velocity dt_s``).
+            velocity: Joint speed limits [rad/s], shape (nq,): the absolute mode's step is ``velocity dt_s``
+                (the delta mode does not use it).
         """
         bound = self.bound
         a = np.minimum(np.maximum(action, -bound), bound)
         if self.mode == "delta":
             dq = self.max_delta_rad * a
         else:
+            if velocity is None:
+                raise ConfigurationError("ActionSpec.joint_target: the absolute mode needs the joint speed limits")
             step_limit = velocity * self.dt_s
             dq = np.minimum(np.maximum(a - q, -step_limit), step_limit)
         return np.minimum(np.maximum(q + dq, lower), upper)

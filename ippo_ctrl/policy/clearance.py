@@ -16,7 +16,7 @@ dynamics). A step that already keeps the rows is returned unchanged.
 During training it lets the policy find out, step by step and by how much, which of its requests would run
 into something: the env subtracts a penalty proportional to the change (``ReachConfig.projection_penalty``),
 and the episode goes on along the obstacle instead of ending at the first contact. Evaluation turns it off
-(:data:`ippo_ctrl.training.envs.reach.TRAINING_ONLY`): the policy must then keep clear on its own.
+(:data:`ippo_ctrl.training.envs.devices.TRAINING_ONLY`): the policy must then keep clear on its own.
 
 :class:`ClearanceLayer` is the same projection with rows that the observation gives (the obstacles' distance
 gradients, and the table and self pairs at the observed joint positions), so that it can be the policy's own
@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from ippo_ctrl.policy.action import ActionSpec
 from ippo_ctrl.policy.features import observation_size
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import RobotModel
@@ -142,7 +143,12 @@ class ClearanceLayer:
         if not self.robot:
             return g, h
         g_structure, h_structure = _structure_projection(self.robot, self.clearance_m, self.reach_m).rows(obs[:nq])
-        return np.vstack([g, g_structure]), np.concatenate([h, h_structure])
+        return np.concatenate([g, g_structure]), np.concatenate([h, h_structure])
+
+    @functools.cached_property
+    def _action(self) -> ActionSpec:
+        """The delta actions the layer projects (their mapping: :meth:`ActionSpec.joint_target`)."""
+        return ActionSpec("delta", self.max_delta_rad)
 
     @functools.cached_property
     def _limits(self) -> tuple[np.ndarray, np.ndarray]:
@@ -157,12 +163,19 @@ class ClearanceLayer:
         return StepProjection.project(dq, g, h, lb, ub)
 
     def apply(self, obs: np.ndarray, action: np.ndarray) -> np.ndarray:
-        """The action (in units of ``max_delta_rad``) after the layer, for a delta action and its observation."""
+        """The action (in units of ``max_delta_rad``) after the layer, for a delta action and its observation:
+        ``action`` itself when its increment keeps the rows (:meth:`increment` with :func:`step_bounds`, whose
+        bounds are made only for a step that needs the projection)."""
+        g, h = self.rows(obs)
+        if h.size == 0:
+            return action
         lower, upper = self._limits
         q = obs[: lower.shape[0]]
-        dq = np.minimum(np.maximum(q + self.max_delta_rad * action, lower), upper) - q
-        safe = self.increment(obs, dq, *step_bounds(q, dq, lower, upper, self.max_delta_rad))
-        return action if safe is dq else safe / self.max_delta_rad
+        dq = self._action.joint_target(q, action, lower, upper) - q
+        if float(np.max(g @ dq - h)) <= 0.0:
+            return action
+        safe = StepProjection.project(dq, g, h, *step_bounds(q, dq, lower, upper, self.max_delta_rad))
+        return safe / self.max_delta_rad
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready fields (a policy's ``config.json`` stores them under ``clearance_layer``)."""

@@ -23,17 +23,15 @@ values per obstacle: the vector from the nearest point of the five links to the 
 the TCP (``obs_k_cx .. obs_k_cz``), both in the base frame [m]: 16 + 7 n values (37 with three obstacles).
 A distance alone says how near an obstacle is, not on which side: a policy that sees only ``d_obs`` cannot
 tell which way is clear of an obstacle beside the upper arm. The default ``"distance"`` is the paper's state.
-Measured (IPPO, 2e6 kinematic steps, seed 0, the shipped card's other flags): geometry 91.2 % within 50 mm
-with 12.6 % collisions against the shipped distance policy's 89 % and 13.2 %, within seed noise, so the
-shipped policy keeps the paper's state; most remaining collisions happen in the first five steps from
-starts 2 to 8 cm from an obstacle, where no state helps a policy bounded to 0.1 rad per 50 ms step.
+No shipped policy uses the geometry state: trained like the others, it scored within seed noise of the
+paper's state (the obstacle policy's model card has the figures).
 
 **Distance gradients (beyond the paper).** ``obstacle_features="gradient"`` appends, after ``d_obs``, six
 values per obstacle: ``d d_obs_k / d q``, how fast each joint closes (negative) or opens the gap to obstacle
 ``k`` [m/rad], from the witness point on the nearest link and its Jacobian (``d_obs_k_dq1 .. d_obs_k_dq6``;
-16 + 7 n values). It says in joint space, where the policy acts, which way is clear. Measured (IPPO, 1.2e6
-kinematic steps, the shipped card's other flags, 300 validation episodes): 83.3-85.0 % within 50 mm with
-16.7-20.0 % collisions over the run's snapshots, no better than the paper's state.
+16 + 7 n values). It says in joint space, where the policy acts, which way is clear, and it gives the
+first-order clearance rows of the policy's clearance layer (:mod:`ippo_ctrl.policy.clearance`): the shipped
+``ur5e_reach_obstacles`` reads it.
 """
 
 from __future__ import annotations

@@ -1,49 +1,47 @@
-"""The safety layer: one constraint per module (``G x <= h`` over the next joint velocity) and the filter.
+"""The safety layer: one constraint per module (:mod:`ippo_ctrl.safety.constraints`), the QP and the filter.
 
 It imports neither a simulator nor the learner: it holds for any policy.
 """
 
-from ippo_ctrl.safety.acceleration_limit import acceleration_limit
-from ippo_ctrl.safety.constraint import Constraint, MotionState, approach_bound, braking_speed
+from ippo_ctrl.safety.constraint import (
+    Constraint,
+    JointLimitParams,
+    MotionState,
+    approach_bound,
+    box,
+    braking_speed,
+)
+from ippo_ctrl.safety.constraints.pairs import CLEARANCE_BUFFER_M, DamperParams
 from ippo_ctrl.safety.filter import (
-    QP,
-    SOLVERS,
+    JOINT_LIMITS,
+    PAIR_CONSTRAINTS,
     FilterResult,
-    QPSolution,
     SafetyConfig,
     SafetyFilter,
-    TaskTerm,
-    build_qp,
-    solve_qp,
-    with_slack,
+    Stack,
 )
-from ippo_ctrl.safety.jerk_limit import jerk_limit
-from ippo_ctrl.safety.obstacle_clearance import obstacle_clearance
-from ippo_ctrl.safety.position_limit import position_limit
-from ippo_ctrl.safety.self_collision import self_collision
-from ippo_ctrl.safety.table_clearance import table_clearance
-from ippo_ctrl.safety.velocity_limit import velocity_limit
+from ippo_ctrl.safety.qp import QP, SOLVERS, QPSolution, TaskTerm, build_qp, solve_qp, with_slack
 
 __all__ = [
+    "CLEARANCE_BUFFER_M",
+    "JOINT_LIMITS",
+    "PAIR_CONSTRAINTS",
     "QP",
     "SOLVERS",
     "Constraint",
+    "DamperParams",
     "FilterResult",
+    "JointLimitParams",
     "MotionState",
     "QPSolution",
     "SafetyConfig",
     "SafetyFilter",
+    "Stack",
     "TaskTerm",
-    "acceleration_limit",
     "approach_bound",
+    "box",
     "braking_speed",
     "build_qp",
-    "jerk_limit",
-    "obstacle_clearance",
-    "position_limit",
-    "self_collision",
     "solve_qp",
-    "table_clearance",
-    "velocity_limit",
     "with_slack",
 ]

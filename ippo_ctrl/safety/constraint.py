@@ -1,9 +1,16 @@
-"""The building blocks every safety constraint shares.
+"""What a safety constraint is, and the building blocks every constraint shares.
 
 **Decision variable.** Every constraint is a linear inequality ``G x <= h`` over ``x = qd_next`` [rad/s], the
 joint velocity commanded for the next control cycle of ``dt`` [s] (2 ms at 500 Hz). The command that follows
 from it is ``q_next = q + x dt`` [rad] and ``qdd_next = (x - qd) / dt`` [rad/s^2], with ``(q, qd, qdd)`` the
 last command (:class:`MotionState`).
+
+**Two kinds.** Each constraint is one module of :mod:`ippo_ctrl.safety.constraints` with a ``LABEL`` and a
+numba-compiled kernel, the code the filter runs. A joint limit's ``bounds(state, params, lo, hi)`` bounds each
+joint on its own, ``lo <= x <= hi`` (the rows ``[I; -I] x <= [hi; -lo]``, :func:`box`), from the
+:class:`MotionState` and the :class:`JointLimitParams`; the filter intersects the limits into the QP's bounds.
+A pair constraint's ``rows(...)`` writes one damper row and its lead row per collision pair of its kind
+(:mod:`ippo_ctrl.safety.constraints.pairs`).
 
 **Braking awareness.** A bound on a speed toward a limit at distance ``D`` is never larger than
 :func:`braking_speed`, the largest speed from which the motion can still stop within ``D`` when braking at
@@ -18,6 +25,8 @@ from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
+
+from ippo_ctrl.safety._jit import kernel
 
 
 class Constraint(NamedTuple):
@@ -62,29 +71,51 @@ class MotionState(NamedTuple):
     qdd: np.ndarray
 
 
-def braking_speed(distance: float | np.ndarray, decel: float | np.ndarray, reaction_s: float) -> np.ndarray:
+class JointLimitParams(NamedTuple):
+    """The joint limits as every joint-limit kernel reads them.
+
+    Attributes:
+        lower_m: Lower position limits plus the margin kept from them [rad], shape (nq,).
+        upper_m: Upper position limits less the margin [rad], shape (nq,).
+        v_max: Velocity limits [rad/s], shape (nq,).
+        a_max: Acceleration limits [rad/s^2], shape (nq,).
+        j_max: Jerk limits [rad/s^3], shape (nq,).
+        dt_s: Control cycle [s].
+        reaction_s: Reaction time of the braking bounds [s] (``max a / j``), also the position lead's lead time.
+    """
+
+    lower_m: np.ndarray
+    upper_m: np.ndarray
+    v_max: np.ndarray
+    a_max: np.ndarray
+    j_max: np.ndarray
+    dt_s: float
+    reaction_s: float
+
+
+@kernel
+def braking_speed(distance: float, decel: float, reaction_s: float) -> float:
     """Largest speed ``v >= 0`` [unit/s] that can stop within ``distance`` [unit] (0 when ``distance <= 0``).
 
-    Solves ``v t_r + v^2 / (2 a) = D``: ``v = -a t_r + sqrt((a t_r)^2 + 2 a D)`` with ``D = max(distance, 0)``.
+    Solves ``v t_r + v^2 / (2 a) = D`` for ``a = decel`` [unit/s^2], ``t_r = reaction_s`` [s] and
+    ``D = max(distance, 0)``: ``v = sqrt((a t_r)^2 + 2 a D) - a t_r``.
     """
-    d = np.maximum(np.asarray(distance, dtype=float), 0.0)
-    a = np.asarray(decel, dtype=float)
-    at = a * reaction_s
-    return -at + np.sqrt(at * at + 2.0 * a * d)
-
-
-def approach_bound(
-    distance_m: float, clearance_m: float, decel: float, reaction_s: float, damper_time_s: float
-) -> float:
-    """Approach speed [m/s] the damper allows at a surface distance ``d`` [m] to keep ``d >= d_s`` [m].
-
-    ``v_max(d) = min((d - d_s) / tau, v_b(d - d_s))`` with ``d - d_s`` floored at 0: the velocity damper
-    (Kanehiro et al. 2008) with time constant ``tau`` [s] and the braking bound :func:`braking_speed` at
-    ``decel`` [m/s^2] after ``reaction_s`` [s]. At or inside the clearance only moving apart is allowed.
-    """
-    gap = max(distance_m - clearance_m, 0.0)
+    d = max(distance, 0.0)
     at = decel * reaction_s
-    return min(gap / damper_time_s, -at + math.sqrt(at * at + 2.0 * decel * gap))
+    return math.sqrt(at * at + 2.0 * decel * d) - at
+
+
+@kernel
+def approach_bound(gap: float, decel: float, reaction_s: float, time_s: float) -> float:
+    """Largest speed [unit/s] toward a boundary ``gap`` [unit] away (0 when ``gap <= 0``).
+
+    ``v_max = min(D / T, v_b(D))`` with ``D = max(gap, 0)``: within one step of ``T = time_s`` [s] the motion
+    stays short of the boundary (the velocity damper of Kanehiro et al. 2008 with ``T = tau``, or one control
+    cycle ``T = dt``), and it can still stop before it braking at ``decel`` [unit/s^2] after ``reaction_s``
+    [s] (:func:`braking_speed`).
+    """
+    d = max(gap, 0.0)
+    return min(d / time_s, braking_speed(d, decel, reaction_s))
 
 
 #: The signs of every array :func:`unit_rows` handed out, by ``id`` (the arrays are cached, so ids stay valid).
@@ -95,8 +126,8 @@ _UNIT_SIGNS: dict[int, tuple[float, ...]] = {}
 def unit_rows(n: int, signs: tuple[float, ...]) -> np.ndarray:
     """``[s_0 I; s_1 I; ...]`` of shape (len(signs) n, n), read-only and cached (the box constraints' ``G``).
 
-    :func:`~ippo_ctrl.safety.filter.build_qp` recognises these arrays and turns their rows into bounds
-    without inspecting them (:func:`box_signs`).
+    :func:`~ippo_ctrl.safety.qp.build_qp` recognises these arrays and turns their rows into bounds without
+    inspecting them (:func:`box_signs`).
     """
     out = np.vstack([s * np.eye(n) for s in signs])
     out.setflags(write=False)

@@ -1,60 +1,71 @@
-"""The SafetyFilter: stacks the constraints into a QP (a pure function) and solves it (another).
+"""The SafetyFilter: evaluates the constraints at the last command, stacks them, and solves the QP.
 
-The QP over the next joint velocity ``x`` [rad/s] (see :mod:`ippo_ctrl.safety.constraint`)::
+Each constraint is one module of :mod:`ippo_ctrl.safety.constraints` with a ``LABEL`` and a compiled kernel.
+The filter composes two lists: :data:`JOINT_LIMITS` (boxes ``lo <= x <= hi``, intersected into the QP's
+bounds ``lb, ub``) and :data:`PAIR_CONSTRAINTS` (damper rows ``G x <= h`` for the collision pairs of one kind
+each). :meth:`SafetyFilter.stack` evaluates both (:class:`Stack`), :meth:`SafetyFilter.qp` makes the QP of a
+stack (the cost is :func:`~ippo_ctrl.safety.qp.build_qp`'s), and :func:`~ippo_ctrl.safety.qp.solve_qp` solves
+it. When ``x_ref`` already satisfies every row and there is no task term, the filter returns it unchanged
+without solving (it is then the QP's exact optimum): that is what makes the filter minimally invasive.
 
-    minimise    1/2 (x - x_ref)^T W (x - x_ref) + 1/2 w_t |J_tcp x - v_task|^2 + 1/2 eps |x - x_ref|^2
-    subject to  G x <= h,   lb <= x <= ub
-
-``x_ref`` is the requested (smoothed policy) velocity, ``W = w_ref I``; the task term is the hybrid mode's
-differential IK near the target. :func:`build_qp` turns every single-joint row (position, velocity,
-acceleration and jerk limits) into the bounds ``lb, ub`` and keeps the distance rows in ``G``. When
-``x_ref`` already satisfies every row and there is no task term, the filter returns it unchanged without
-solving (it is then the QP's exact optimum): that is what makes the filter minimally invasive.
+Adding a constraint is a module and an entry in one of the lists (for a joint limit also its call in
+:func:`joint_bounds`, which computes every joint limit in one compiled call: in the control loop each call
+from Python into numba costs 1.5-2 us, about what the limits' arithmetic costs in all).
 """
 
 from __future__ import annotations
 
 import math
-import time
-from collections.abc import Sequence
-from ctypes import c_int
 from dataclasses import dataclass
+from itertools import compress
 from typing import NamedTuple
 
-import daqp
 import numpy as np
-import qpsolvers
 
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.robot.collision import KINDS, CollisionModel, NearSet
 from ippo_ctrl.robot.model import JointLimits, RobotModel
-from ippo_ctrl.safety import _kernels as kernels
-from ippo_ctrl.safety._pair_rows import DamperParams
-from ippo_ctrl.safety.constraint import Constraint, MotionState, box, box_signs
+from ippo_ctrl.safety._jit import kernel
+from ippo_ctrl.safety.constraint import Constraint, JointLimitParams, MotionState, box
+from ippo_ctrl.safety.constraints import (
+    acceleration,
+    jerk,
+    obstacle,
+    position,
+    position_lead,
+    self_collision,
+    table,
+    velocity,
+)
+from ippo_ctrl.safety.constraints.pairs import CLEARANCE_BUFFER_M, DamperParams
+from ippo_ctrl.safety.qp import (
+    FEASIBILITY_TOL,
+    QP,
+    SOLVER_OPTIONS,
+    SOLVERS,
+    QPSolution,
+    TaskTerm,
+    build_qp,
+    solve_qp,
+    with_slack,
+)
 
-#: The QP solvers the filter accepts. ``osqp`` and ``proxqp`` are called through qpsolvers; ``daqp`` (the default)
-#: gets the stacked arrays handed to ``daqp.solve`` exactly as qpsolvers' own daqp backend stacks them, without
-#: qpsolvers' problem and solution bookkeeping, which costs more than the solve itself on our 6-variable QPs
-#: (``benchmarks/bench_controller.py`` measures both; ``tests/test_safety_filter.py`` checks they agree).
-SOLVERS = ("daqp", "osqp", "proxqp")
-#: Tight tolerances for the iterative solvers: the filter checks every solution against ``G x <= h``.
-SOLVER_OPTIONS: dict[str, dict[str, object]] = {
-    "daqp": {},
-    "osqp": {"eps_abs": 1e-9, "eps_rel": 1e-9, "polish": True, "max_iter": 10000},
-    "proxqp": {"eps_abs": 1e-10},
-}
-#: A solution may exceed a row of ``G x <= h`` by this much [same units as h] before it counts as failed.
-#: daqp's answers on our rows (some 40x scaled lead rows, some with near-zero gradients) miss by up to ~1e-5;
-#: on a distance row 1e-4 m/s is 0.2 um over a 2 ms cycle, far below :data:`CLEARANCE_BUFFER_M`, and the
-#: final guard still checks every clearance exactly.
-FEASIBILITY_TOL = 1e-4
-#: The distance rows keep this much [m] beyond each clearance. They are first order in ``dt``: a link sliding
-#: along an obstacle at speed ``v`` loses about ``v^2 dt^2 / (2 R)`` per cycle to the distance's curvature
-#: (``R`` the radii of the pair), which the damper wins back only at ``(d - d_s) dt / tau``, so the pair
-#: settles ``v^2 dt tau / (2 R)`` inside the rows' clearance: 45 um at 0.25 m/s around a 2.5 cm sphere and a
-#: 4.5 cm capsule, 0.7 mm at 1 m/s. Without the buffer that is inside the clearance, and the controller's
-#: final guard (exact, at the clearance) stops the arm. 1 mm covers link speeds up to about 1.2 m/s.
-CLEARANCE_BUFFER_M = 1e-3
+__all__ = [
+    "CLEARANCE_BUFFER_M",
+    "FEASIBILITY_TOL",
+    "QP",
+    "SOLVERS",
+    "SOLVER_OPTIONS",
+    "FilterResult",
+    "QPSolution",
+    "SafetyConfig",
+    "SafetyFilter",
+    "Stack",
+    "TaskTerm",
+    "build_qp",
+    "solve_qp",
+    "with_slack",
+]
 
 
 @dataclass(frozen=True)
@@ -109,48 +120,6 @@ class SafetyConfig:
             raise ConfigurationError(f"SafetyConfig.solver must be one of {', '.join(SOLVERS)}. Got: {self.solver!r}")
 
 
-class TaskTerm(NamedTuple):
-    """The hybrid mode's task-space objective ``1/2 w |J x - v|^2``.
-
-    Attributes:
-        jacobian: TCP linear-velocity Jacobian (3, nq) [m/s per rad/s].
-        velocity: Desired TCP velocity (3,) [m/s].
-        weight: ``w`` [(s/m)^2], > 0.
-    """
-
-    jacobian: np.ndarray
-    velocity: np.ndarray
-    weight: float
-
-
-class QP(NamedTuple):
-    """``min 1/2 x^T P x + c^T x`` s.t. ``G x <= h``, ``lb <= x <= ub``; ``labels[i]`` names row ``i`` of ``G``."""
-
-    P: np.ndarray
-    c: np.ndarray
-    G: np.ndarray
-    h: np.ndarray
-    lb: np.ndarray
-    ub: np.ndarray
-    labels: tuple[str, ...]
-
-
-class QPSolution(NamedTuple):
-    """Result of :func:`solve_qp`.
-
-    Attributes:
-        status: ``"optimal"``, ``"infeasible"``, ``"failed"`` or ``"non_finite"``.
-        x: The solution [rad/s] (``None`` unless optimal).
-        solve_time_s: Wall time of the solver call [s].
-        message: Why, when not optimal.
-    """
-
-    status: str
-    x: np.ndarray | None
-    solve_time_s: float
-    message: str = ""
-
-
 class FilterResult(NamedTuple):
     """Result of :meth:`SafetyFilter.filter`.
 
@@ -175,141 +144,126 @@ class FilterResult(NamedTuple):
     intrusion: str = ""
 
 
-def build_qp(
-    constraints: Sequence[tuple[str, Constraint]],
-    x_ref: np.ndarray,
-    weight_ref: float = 1.0,
-    task: TaskTerm | None = None,
-    regularization: float = 1e-6,
-) -> QP:
-    """Stack ``constraints`` and the objective into a :class:`QP` (pure: no solver, no robot)."""
-    n = x_ref.shape[0]
-    P = (weight_ref + regularization) * np.eye(n)
-    c = -(weight_ref + regularization) * x_ref
-    if task is not None:
-        P = P + task.weight * task.jacobian.T @ task.jacobian
-        c = c - task.weight * task.jacobian.T @ task.velocity
-    ups: list[np.ndarray] = [np.full(n, np.inf)]
-    lows: list[np.ndarray] = [np.full(n, -np.inf)]
-    rows: list[np.ndarray] = []
-    bounds: list[np.ndarray] = []
-    labels: list[str] = []
-    for label, con in constraints:
-        if con.inactive:
-            continue
-        signs = box_signs(con.G)
-        if signs is not None:  # a box constraint: block b says signs[b] * x <= h_b
-            for sign, hb in zip(signs, con.h.reshape(len(signs), n), strict=True):
-                (ups if sign > 0 else lows).append(hb / sign)
-            continue
-        single = np.count_nonzero(con.G, axis=1) == 1
-        if np.any(single):
-            G1, h1 = con.G[single], con.h[single]
-            col = np.argmax(np.abs(G1), axis=1)
-            coef = G1[np.arange(G1.shape[0]), col]
-            for j_col, c_j, v_j in zip(col.tolist(), coef.tolist(), (h1 / coef).tolist(), strict=True):
-                bound = np.full(n, np.inf if c_j > 0 else -np.inf)
-                bound[j_col] = v_j
-                (ups if c_j > 0 else lows).append(bound)
-        if not np.all(single):
-            rows.append(con.G[~single])
-            bounds.append(con.h[~single])
-            labels.extend([label] * int(np.count_nonzero(~single)))
-    ub = np.min(ups, axis=0)
-    lb = np.max(lows, axis=0)
-    G = np.vstack(rows) if rows else np.empty((0, n))
-    h = np.concatenate(bounds) if bounds else np.empty(0)
-    return QP(P, c, G, h, lb, ub, tuple(labels))
+#: The joint limits, in the order of the rows of :attr:`Stack.lo` / :attr:`Stack.hi` (:func:`joint_bounds`).
+JOINT_LIMITS = (position, velocity, acceleration, jerk, position_lead)
+#: The pair constraints, one per pair kind of :data:`~ippo_ctrl.robot.collision.KINDS` (their ``LABEL``).
+PAIR_CONSTRAINTS = (obstacle, table, self_collision)
 
 
-def with_slack(qp: QP, slack_weight: float = 1e6, rows: np.ndarray | None = None) -> QP:
-    """The same QP with a slack ``s >= 0`` on the rows of ``G`` selected by the mask ``rows`` (default: every
-    row; the bounds and the other rows stay hard).
+@kernel
+def joint_bounds(
+    q: np.ndarray,
+    qd: np.ndarray,
+    qdd: np.ndarray,
+    lower_m: np.ndarray,
+    upper_m: np.ndarray,
+    v_max: np.ndarray,
+    a_max: np.ndarray,
+    j_max: np.ndarray,
+    dt_s: float,
+    reaction_s: float,
+    yields: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Row ``b`` of ``lo, hi`` (len(JOINT_LIMITS), nq): the bounds of ``JOINT_LIMITS[b]`` [rad/s], one call
+    each in the list's order; and their :func:`intersect` ``lb, ub`` (nq,), ``yields[b]`` from the limits'
+    ``YIELDS``. The other arguments are a :class:`MotionState` and the :class:`JointLimitParams`, flat (a tuple
+    costs microseconds to pass into numba)."""
+    state = MotionState(q, qd, qdd)
+    params = JointLimitParams(lower_m, upper_m, v_max, a_max, j_max, dt_s, reaction_s)
+    nb, n = yields.shape[0], q.shape[0]
+    lo = np.full((nb, n), np.nan)  # a limit of the list without its call here leaves NaN: never admitted
+    hi = np.full((nb, n), np.nan)
+    position.bounds(state, params, lo[0], hi[0])
+    velocity.bounds(state, params, lo[1], hi[1])
+    acceleration.bounds(state, params, lo[2], hi[2])
+    jerk.bounds(state, params, lo[3], hi[3])
+    position_lead.bounds(state, params, lo[4], hi[4])
+    lb = np.empty(n)
+    ub = np.empty(n)
+    intersect(lo, hi, yields, lb, ub)
+    return lo, hi, lb, ub
 
-    Over ``z = (x, s)``: ``min 1/2 x^T P x + c^T x + 1/2 w |s|^2`` s.t. ``G x - E s <= h``, ``lb <= x <= ub``,
-    ``s >= 0`` (``E`` picks the softened rows). With every row soft it is feasible whenever the bounds are;
-    ``s > 0`` says by how much a row is missed. The first ``n`` entries of a solution are ``x``.
+
+@kernel
+def intersect(lo: np.ndarray, hi: np.ndarray, yields: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> None:
+    """The box ``lb <= x <= ub`` [rad/s] of the limits' bounds ``lo, hi`` (b, nq), into ``lb, ub`` (nq,).
+
+    The limits that do not yield are intersected in order; each limit with ``yields[b]`` is then clamped into
+    that intersection, in place (``hi[b] >= max lo``, ``lo[b] <= min hi``: it never empties the box), and
+    intersected too.
     """
-    n, m = qp.P.shape[0], qp.G.shape[0]
-    soft = np.flatnonzero(np.ones(m, dtype=bool) if rows is None else rows)
-    k = soft.shape[0]
-    P = np.zeros((n + k, n + k))
-    P[:n, :n] = qp.P
-    P[n:, n:] = slack_weight * np.eye(k)
-    E = np.zeros((m, k))
-    E[soft, np.arange(k)] = 1.0
-    G = np.hstack([qp.G, -E])
-    lb = np.concatenate([qp.lb, np.zeros(k)])
-    ub = np.concatenate([qp.ub, np.full(k, np.inf)])
-    return QP(P, np.concatenate([qp.c, np.zeros(k)]), G, qp.h, lb, ub, qp.labels)
+    nb, n = lo.shape
+    for i in range(n):
+        low, high, first = -np.inf, np.inf, True
+        for b in range(nb):
+            if yields[b]:
+                continue
+            if first:
+                low, high, first = lo[b, i], hi[b, i], False
+            else:
+                low = max(low, lo[b, i])
+                high = min(high, hi[b, i])
+        for b in range(nb):
+            if yields[b]:
+                hi[b, i] = max(hi[b, i], low)
+                lo[b, i] = min(lo[b, i], high)
+                low = max(low, lo[b, i])
+                high = min(high, hi[b, i])
+        lb[i] = low
+        ub[i] = high
 
 
-def solve_qp(qp: QP, solver: str = "daqp", initvals: np.ndarray | None = None, direct: bool = True) -> QPSolution:
-    """Solve ``qp`` with ``solver`` and check the answer; never raises on a solver failure.
-
-    ``direct`` (the default) hands a ``daqp`` problem straight to the daqp binding; ``direct=False`` (or any
-    other solver) goes through ``qpsolvers.solve_problem``.
-    """
-    defect = kernels.qp_defect(qp.P, qp.c, qp.G, qp.h, qp.lb, qp.ub)
-    if defect == 1:
-        return QPSolution("non_finite", None, 0.0, "the QP holds NaN or an infinite cost or row")
-    if defect > 1:
-        j = defect - 2
-        return QPSolution("infeasible", None, 0.0, f"joint {j}: bounds {qp.lb[j]:.6g} > {qp.ub[j]:.6g}")
-    has_rows = qp.G.shape[0] > 0
-    start = time.perf_counter()
-    try:
-        if solver == "daqp" and direct:
-            x = _solve_daqp(qp)
+@kernel
+def binding(
+    x: np.ndarray, lo: np.ndarray, hi: np.ndarray, G: np.ndarray, h: np.ndarray, row_group: np.ndarray, tol: float
+) -> tuple[float, np.ndarray]:
+    """How ``x`` meets a stack: the largest violation over bounds and rows (<= 0: feasible; ``inf`` when
+    anything is NaN), and per group whether it binds (violation > ``-tol``). Groups ``0..b-1`` are the bound
+    rows ``lo``/``hi`` (b, nq); group ``b + row_group[r]`` holds row ``r`` of ``G x <= h``."""
+    nb, n = lo.shape
+    groups = nb + (row_group.max() + 1 if row_group.shape[0] else 0)
+    flags = np.zeros(groups, dtype=np.bool_)
+    worst = -np.inf
+    for b in range(nb):
+        for i in range(n):
+            v = max(x[i] - hi[b, i], lo[b, i] - x[i])
+            if v != v:  # NaN
+                worst = np.inf
+                flags[b] = True
+            else:
+                worst = max(worst, v)
+                if v > -tol:
+                    flags[b] = True
+    for r in range(G.shape[0]):
+        v = -h[r]
+        for i in range(n):
+            v += G[r, i] * x[i]
+        if v != v:
+            worst = np.inf
+            flags[nb + row_group[r]] = True
         else:
-            problem = qpsolvers.Problem(
-                qp.P, qp.c, qp.G if has_rows else None, qp.h if has_rows else None, lb=qp.lb, ub=qp.ub
-            )
-            solution = qpsolvers.solve_problem(problem, solver=solver, initvals=initvals, **SOLVER_OPTIONS[solver])
-            x = solution.x if solution.found else None
-    except Exception as exc:  # a solver's own error must not escape the 500 Hz loop
-        return QPSolution("failed", None, time.perf_counter() - start, f"{solver} raised {exc!r}")
-    elapsed = time.perf_counter() - start
-    if x is None:
-        return QPSolution("infeasible", None, elapsed, f"{solver} found no solution")
-    x = np.asarray(x, dtype=float)
-    clamped, excess, finite = kernels.clamp_and_excess(x, qp.lb, qp.ub, qp.G, qp.h)  # the solver's bound tolerance
-    if not finite:
-        return QPSolution("non_finite", None, elapsed, f"{solver} returned {x.tolist()}")
-    x = clamped
-    if excess > FEASIBILITY_TOL:
-        return QPSolution("infeasible", None, elapsed, f"{solver}'s solution violates a row by {excess:.3g}")
-    return QPSolution("optimal", x, elapsed)
+            worst = max(worst, v)
+            if v > -tol:
+                flags[nb + row_group[r]] = True
+    return worst, flags
 
 
-#: daqp's constraint-sense flags are C ints (the dtype is looked up once: converting ``c_int`` costs microseconds).
-_C_INT = np.dtype(c_int)
-#: What daqp takes for an infinite bound.
-_DAQP_INF = 1e30
-
-
-def _solve_daqp(qp: QP) -> np.ndarray | None:
-    """``daqp.solve`` on ``qp`` as qpsolvers' daqp backend calls it: the bounds as its first ``n`` simple
-    constraints, the rows of ``G`` after them (all inequalities). ``None`` when daqp finds no solution."""
-    upper, lower = kernels.daqp_limits(qp.lb, qp.ub, qp.h, _DAQP_INF)
-    x, _, exitflag, _ = daqp.solve(qp.P, qp.c, qp.G, upper, lower, np.zeros(upper.shape[0], dtype=_C_INT))
-    return x if exitflag > 0 else None
-
-
-#: Per stacked distance row: labels, the index of its constraint, the lead-row mask (see ``_row_layout``).
-_RowLayout = tuple[tuple[str, ...], np.ndarray, np.ndarray]
+#: Per stacked distance row: labels, the index of its constraint, the lead-row mask; each kind's rows (see
+#: ``SafetyFilter._row_layout``).
+_RowLayout = tuple[tuple[str, ...], np.ndarray, np.ndarray, tuple[tuple[str, slice], ...]]
 
 
 class Stack(NamedTuple):
     """Every constraint at one command, stacked as the QP takes them (from :meth:`SafetyFilter.stack`).
 
     Attributes:
-        bound_labels: Labels of the per-joint limits (``"position"``, ``"velocity"``, ...).
-        lo, hi: Their bounds on ``x`` [rad/s], shape (len(bound_labels), nq).
+        bound_labels: Labels of the joint limits (``"position"``, ``"velocity"``, ...).
+        lo, hi: Their bounds on ``x`` [rad/s], shape (len(bound_labels), nq) (a yielding limit's clamped).
         lb, ub: The intersection: ``lb <= x <= ub`` [rad/s], shape (nq,).
-        rows: The distance constraints (``"obstacle"``, ``"table"``, ``"self"``) that have rows.
+        spans: The pair constraints (``"obstacle"``, ``"table"``, ``"self"``) that have rows, with their rows
+            of ``G, h`` (:attr:`rows` gives them as constraints).
         G, h: Their rows stacked, ``G x <= h``; ``labels[i]`` names row ``i``.
-        row_group: For each row, the index of its constraint in ``rows``.
+        row_group: For each row, the index of its constraint in ``spans``.
         lead: Mask of the lead rows (the jerk-aware twin of each damper row) among the rows of ``G``.
         nearest: Smallest signed distance over all pairs at the command [m].
         intrusion: The first pair found inside its clearance, described, or ''.
@@ -321,7 +275,7 @@ class Stack(NamedTuple):
     hi: np.ndarray
     lb: np.ndarray
     ub: np.ndarray
-    rows: tuple[tuple[str, Constraint], ...]
+    spans: tuple[tuple[str, slice], ...]
     G: np.ndarray
     h: np.ndarray
     labels: tuple[str, ...]
@@ -333,14 +287,19 @@ class Stack(NamedTuple):
 
     def admits(self, x: np.ndarray) -> bool:
         """Whether ``x`` [rad/s] satisfies every bound and row."""
-        worst, _ = kernels.binding(x, self.lo, self.hi, self.G, self.h, self.row_group, 0.0)
+        worst, _ = binding(x, self.lo, self.hi, self.G, self.h, self.row_group, 0.0)
         return bool(worst <= 0.0)
 
     def active(self, x: np.ndarray, tol: float = 1e-9) -> tuple[str, ...]:
         """Labels of the constraints that bind at ``x`` (violation above ``-tol``)."""
-        _, flags = kernels.binding(x, self.lo, self.hi, self.G, self.h, self.row_group, tol)
-        names = self.bound_labels + tuple(label for label, _ in self.rows)
-        return tuple(name for name, hit in zip(names, flags.tolist(), strict=True) if hit)
+        _, flags = binding(x, self.lo, self.hi, self.G, self.h, self.row_group, tol)
+        names = self.bound_labels + tuple([label for label, _ in self.spans])
+        return tuple(compress(names, flags.tolist()))
+
+    @property
+    def rows(self) -> tuple[tuple[str, Constraint], ...]:
+        """Each pair constraint that has rows, labelled, its ``G x <= h`` as views of :attr:`G`, :attr:`h`."""
+        return tuple([(label, Constraint(self.G[span], self.h[span])) for label, span in self.spans])
 
     def constraints(self) -> list[tuple[str, Constraint]]:
         """Every constraint as labelled ``G x <= h`` (the bounds as unit rows), for :func:`build_qp`."""
@@ -365,35 +324,46 @@ class SafetyFilter:
         self.collision = collision
         self.limits = limits
         self.config = config
+        #: The time a jerk-limited profile needs to build up full deceleration, ``max a / j`` [s]: the braking
+        #: bounds' reaction time and the lead rows' lead time.
         self.reaction_s = float(np.max(limits.acceleration / limits.jerk))
-        dt, a = config.dt_s, limits.acceleration
+        dt, a, margin = config.dt_s, limits.acceleration, config.position_margin_rad
+        #: The joint limits' parameters (:data:`JOINT_LIMITS`).
+        self.joint_params = JointLimitParams(
+            limits.lower + margin, limits.upper - margin, limits.velocity, a, limits.jerk, dt, self.reaction_s
+        )
+        self._yields = np.array([limit.YIELDS for limit in JOINT_LIMITS], dtype=np.bool_)
+        self._bound_labels = tuple(limit.LABEL for limit in JOINT_LIMITS)
+        #: The distance rows' shape: nominal, and with the emergency deceleration (``relaxed``).
         self._params = {
             False: DamperParams(dt, a, config.decel_fraction, self.reaction_s, config.damper_time_s, self.reaction_s),
             True: DamperParams(
                 dt, a, config.emergency_decel_fraction, self.reaction_s, config.damper_time_s, self.reaction_s
             ),
         }
+        self._rows_per_pair = self._params[False].rows_per_pair
+        #: Per pair kind: the clearance [m].
         self._need = {
-            "obstacle": config.obstacle_clearance_m,
-            "table": config.table_clearance_m,
-            "self": config.self_clearance_m,
+            obstacle.LABEL: config.obstacle_clearance_m,
+            table.LABEL: config.table_clearance_m,
+            self_collision.LABEL: config.self_clearance_m,
         }
+        #: Per pair constraint: its label, kernel, and the distance its rows keep (CLEARANCE_BUFFER_M beyond the
+        #: clearance) [m].
+        self._pair_rows = tuple((c.LABEL, c.rows, self._need[c.LABEL] + CLEARANCE_BUFFER_M) for c in PAIR_CONSTRAINTS)
         self._largest_need = max(self._need.values())
         self._P = (1.0 + 1e-6) * np.eye(robot.nq)  # build_qp's cost for weight_ref = 1
-        # Per pair of the collision model: its clearance, the distance its rows keep, whether both points move.
-        # (The pairs are fixed when the obstacle count is: CollisionModel.set_obstacles rebuilds otherwise.)
+        self._layouts: dict[tuple[tuple[str, tuple[int, int]], ...], _RowLayout] = {}  # see _row_layout
         self._pair_tables()
-        self._upper_m = limits.upper - config.position_margin_rad
-        self._lower_m = limits.lower + config.position_margin_rad
+        if sorted(c.LABEL for c in PAIR_CONSTRAINTS) != sorted(KINDS):  # every pair of the NearSet gets its rows
+            raise ConfigurationError(f"PAIR_CONSTRAINTS must hold one constraint per pair kind {KINDS}")
 
     def _pair_tables(self) -> None:
+        """Per pair of the collision model, its clearance (the pairs are fixed while the obstacle count is:
+        ``CollisionModel.set_obstacles`` rebuilds them otherwise)."""
         pairs = self.collision.pairs
         self._pairs_seen = pairs
         self._pair_clearance = np.array([self._need[p.kind] for p in pairs])
-        self._pair_row_clearance = self._pair_clearance + CLEARANCE_BUFFER_M
-        self._pair_relative = np.array([p.kind == "self" for p in pairs], dtype=np.bool_)
-        self._no_velocity = np.zeros((len(pairs), 3))
-        self._layouts: dict[tuple[tuple[tuple[str, int], ...], bool], _RowLayout] = {}  # see _row_layout
 
     def stack(self, state: MotionState, relaxed: bool = False, near: tuple[float, NearSet] | None = None) -> Stack:
         """Every constraint at the command ``state`` (:class:`Stack`).
@@ -402,93 +372,60 @@ class SafetyFilter:
         ``CollisionModel.near_set(state.q, influence_m, jacobians=True)`` result (the Jacobians must still be
         those at ``state.q``).
         """
-        cfg, lim, robot = self.config, self.limits, self.robot
-        nearest, pairs = near if near is not None else self.collision.near_set(state.q, cfg.influence_m, True)
+        nearest, pairs = near if near is not None else self.collision.near_set(state.q, self.config.influence_m, True)
         if self.collision.pairs is not self._pairs_seen:  # the obstacles were rebuilt (another count or radius)
             self._pair_tables()
-        # position_bounds, velocity_bounds, acceleration_bounds, jerk_bounds and position_lead_bounds, compiled
-        # (see _kernels).
-        lo, hi, lb, ub = kernels.joint_bounds(
-            state.q, state.qd, state.qdd, self._upper_m, self._lower_m, lim.velocity, lim.acceleration, lim.jerk,
-            cfg.dt_s, self.reaction_s,
+        lim = self.joint_params
+        lo, hi, lb, ub = joint_bounds(
+            state.q, state.qd, state.qdd, lim.lower_m, lim.upper_m, lim.v_max, lim.a_max, lim.j_max, lim.dt_s,
+            lim.reaction_s, self._yields,
         )  # fmt: skip
-        rows: tuple[tuple[str, Constraint], ...] = ()
-        intrusion = ""
-        k = pairs.size
+        k, nq = pairs.size, self.robot.nq
         if k:
-            G, h, rows = self._distance_rows(pairs, state.qd, relaxed)
-            labels, row_group, lead = self._row_layout(rows, G.shape[0] == 2 * k)
-            intrusion = self._intrusion(pairs)
+            m = self._rows_per_pair * k
+            G, h = np.empty((m, nq)), np.empty(m)
+            p, qd = self._params[relaxed], state.qd
+            jac, support, velocity = self.robot.data.J, self.robot.frame_support, self.collision.obstacle_velocities
+            for label, rows, clearance in self._pair_rows:
+                span = pairs.bounds.get(label)
+                if span is not None:
+                    rows(
+                        span[0], span[1], pairs.distance, pairs.normal, pairs.point_robot, pairs.point_other,
+                        pairs.frame, pairs.other_frame, pairs.obstacle, velocity, clearance, jac, support, qd,
+                        p.joint_accel, p.decel_fraction, p.reaction_s, p.damper_time_s, p.lead_s, p.dt_s, G, h,
+                    )  # fmt: skip
+            labels, row_group, lead, spans = self._row_layout(pairs.bounds)
+            intrusion = self._intrusion(pairs, nearest)
         else:
-            G, h, labels, row_group = np.empty((0, robot.nq)), np.empty(0), (), np.empty(0, dtype=np.int64)
-            lead = np.zeros(0, dtype=bool)
+            G, h, labels, row_group = np.empty((0, nq)), np.empty(0), (), np.empty(0, dtype=np.int64)
+            spans, lead, intrusion = (), np.zeros(0, dtype=bool), ""
         return Stack(
-            ("position", "velocity", "acceleration", "jerk", "position lead"),
-            lo,
-            hi,
-            lb,
-            ub,
-            rows,
-            G,
-            h,
-            labels,
-            row_group,
-            lead,
-            nearest,
-            intrusion,
-            pairs,
+            self._bound_labels, lo, hi, lb, ub, spans, G, h, labels, row_group, lead, nearest, intrusion, pairs
         )
 
-    def _row_layout(self, rows: tuple[tuple[str, Constraint], ...], with_lead: bool) -> _RowLayout:
-        """Per row of the stacked distance rows: its label, the index of its constraint in ``rows``, and
-        whether it is a lead row (damper and lead row per pair, interleaved). Depends only on how many rows
-        each kind has, so each layout is built once and kept (callers must not write to the arrays)."""
-        counts = tuple((label, c.h.shape[0]) for label, c in rows)
-        key = (counts, with_lead)
+    def _row_layout(self, bounds: dict[str, tuple[int, int]]) -> _RowLayout:
+        """For the pairs of each kind at ``bounds`` (a NearSet's): per row, its label, the index of its
+        constraint, whether it is a lead row (damper and lead row per pair, interleaved); and each kind's rows.
+        Depends only on how many pairs each kind has, so each layout is built once and kept (callers must not
+        write to it)."""
+        key = tuple(bounds.items())
         layout = self._layouts.get(key)
         if layout is None:
-            labels = tuple(label for label, count in counts for _ in range(count))
-            row_group = np.repeat(np.arange(len(counts), dtype=np.int64), [count for _, count in counts])
-            lead = np.tile(np.array([False, True]), len(labels) // 2) if with_lead else np.zeros(0, dtype=bool)
+            per = self._rows_per_pair
+            spans = tuple((kind, slice(per * a, per * b)) for kind, (a, b) in key if b > a)
+            counts = [span.stop - span.start for _, span in spans]
+            labels = tuple(kind for (kind, _), count in zip(spans, counts, strict=True) for _ in range(count))
+            row_group = np.repeat(np.arange(len(spans), dtype=np.int64), counts)
+            lead = np.tile(np.array([False, True]), len(labels) // 2) if per == 2 else np.zeros(len(labels), bool)
             if len(self._layouts) > 4096:  # bounded: the counts per kind are small, but never grow without end
                 self._layouts.clear()
-            layout = self._layouts[key] = (labels, row_group, lead)
+            layout = self._layouts[key] = (labels, row_group, lead, spans)
         return layout
 
-    def _distance_rows(
-        self, near: NearSet, qd: np.ndarray, relaxed: bool
-    ) -> tuple[np.ndarray, np.ndarray, tuple[tuple[str, Constraint], ...]]:
-        """The obstacle, table and self-collision rows of every near pair in one compiled pass.
-
-        The same rows as :func:`~ippo_ctrl.safety.obstacle_clearance.obstacle_clearance`,
-        :func:`~ippo_ctrl.safety.table_clearance.table_clearance` and
-        :func:`~ippo_ctrl.safety.self_collision.self_collision` called on the pairs of their kind (the one
-        constraint per module; ``tests/test_safety_constraints.py`` checks the identity), without paying the
-        fixed cost of three numpy passes every 2 ms. Returns all rows ``G, h`` and the labelled views per kind.
-        """
-        k = near.size
-        clearance, relative = self._pair_row_clearance[near.index], self._pair_relative[near.index]
-        velocity = self._no_velocity[:k]
-        start, stop = near.bounds.get("obstacle", (0, 0))
-        if self.collision.obstacles_moving and stop > start:
-            velocity = np.zeros((k, 3))
-            velocity[start:stop] = self.collision.obstacle_velocities[near.obstacle[start:stop]]
-        p, robot = self._params[relaxed], self.robot
-        G, h = kernels.distance_rows(
-            near.distance, near.normal, near.point_robot, near.point_other, near.frame, near.other_frame, relative,
-            clearance, velocity, robot.data.J, robot.frame_support, qd, p.joint_accel, p.decel_fraction,
-            p.reaction_s, p.damper_time_s, p.lead_s, p.dt_s,
-        )  # fmt: skip
-        per = G.shape[0] // k  # rows per pair (2 with the lead row)
-        views = tuple(
-            (kind, Constraint(G[per * a : per * b], h[per * a : per * b]))
-            for kind, (a, b) in near.bounds.items()
-            if b > a
-        )
-        return G, h, views
-
-    def _intrusion(self, near: NearSet) -> str:
-        if float(near.distance.min()) >= self._largest_need:  # the common case, in one reduction
+    def _intrusion(self, near: NearSet, nearest: float) -> str:
+        """The first pair of ``near`` inside its clearance, described, or ''. ``nearest`` [m] is near_set's
+        smallest distance, that of a pair of ``near`` (the nearest pair is inside the influence distance)."""
+        if nearest >= self._largest_need:  # the common case
             return ""
         if not np.any(near.distance < self._pair_clearance[near.index]):
             return ""

@@ -1,4 +1,4 @@
-"""Simulation: the only part of ippo-ctrl that imports pybullet or mujoco (see DESIGN.md, "Import rules").
+"""Simulation: the only part of ippo-ctrl that imports pybullet or mujoco (see ARCHITECTURE.md, "Import rules").
 
 Importing this package imports pybullet. Nothing outside ``ippo_ctrl/sim/`` (and the training envs built on
 it) may import it, so the controller and the safety layer run where no simulator is installed. MuJoCo (the

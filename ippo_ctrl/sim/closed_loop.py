@@ -48,7 +48,7 @@ import numpy as np
 import pinocchio as pin
 
 from ippo_ctrl import _validate
-from ippo_ctrl.control.controller import Controller, JointCommand, RobotState
+from ippo_ctrl.control import Controller, JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.scene.sampling import START_Q, Scene, SceneSampler

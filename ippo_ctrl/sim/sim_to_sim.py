@@ -25,7 +25,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ippo_ctrl.control.controller import Controller, RobotState
+from ippo_ctrl.control import Controller, RobotState
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.scene.sampling import START_Q, Scene
 from ippo_ctrl.sim import MuJoCoSim, MuJoCoSimConfig

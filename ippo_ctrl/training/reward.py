@@ -23,10 +23,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ippo_ctrl import _validate
 from ippo_ctrl.exceptions import ConfigurationError
@@ -96,35 +97,17 @@ def reward_config(reward: str | RewardConfig | Mapping[str, float]) -> RewardCon
     return REWARDS[_validate.known_name(reward, REWARDS, "reward")]
 
 
-def obstacle_penalty(d_obs: Iterable[float], d_max: float) -> float:
-    """``sum_i psi_i`` with ``psi_i = max(0, 1 - d_i / d_max)``, for distances ``d_i`` [m]."""
-    return sum(max(0.0, 1.0 - d / d_max) for d in d_obs)
-
-
-def reach_reward(
-    error: float,
-    d_obs: Iterable[float] = (),
-    contact: bool = False,
-    config: RewardConfig = RewardConfig(),
-    clearance: float = math.inf,
-) -> float:
-    """One step's reward: ``-[w1 e^2 + ln(e^2 + tau_e) + w2 sum_i psi_i] - contact_penalty [contact]``.
-
-    Args:
-        error: ``e = |p_t - p_e|`` [m], >= 0.
-        d_obs: Per obstacle, the distance to the moving links [m] (the observation's ``d_obs``); empty for
-            the obstacle-free task.
-        contact: Whether the robot touches an obstacle, the table or itself this step.
-        config: The constants (:class:`RewardConfig`; the paper's by default).
-        clearance: The robot's smallest distance to the table and to itself [m], for ``w_clearance``.
-    """
-    e2 = error * error
-    value = -(config.w1 * e2 + math.log(e2 + config.tau_e) + config.w2 * obstacle_penalty(d_obs, config.d_max))
-    if config.w_clearance:
-        value -= config.w_clearance * max(0.0, 1.0 - clearance / config.d_max)
-    if contact:
-        value -= config.contact_penalty
-    return value
+def obstacle_penalty(d_obs: ArrayLike, d_max: float) -> np.ndarray:
+    """``sum_i psi_i`` with ``psi_i = max(0, 1 - d_i / d_max)``, per row of distances ``d_obs`` [m] (shape
+    (n, n_obstacles), or (n_obstacles,) for one row), added obstacle after obstacle; shape (n,) (or ())."""
+    d = np.asarray(d_obs, dtype=np.float64)
+    if d.ndim == 1:
+        return obstacle_penalty(d[None], d_max)[0]
+    penalty = np.zeros(d.shape[0])
+    if d.shape[1]:
+        for column in (1.0 - d / d_max).T:
+            penalty = penalty + np.maximum(column, 0.0)
+    return penalty
 
 
 def reach_rewards(
@@ -134,24 +117,46 @@ def reach_rewards(
     config: RewardConfig = RewardConfig(),
     clearance: np.ndarray | float = math.inf,
 ) -> np.ndarray:
-    """:func:`reach_reward` of many steps at once, equal to it value for value (the same operations in the
-    same order; the logarithm is ``math.log``'s).
+    """The rewards of ``n`` steps: ``-[w1 e^2 + ln(e^2 + tau_e) + w2 sum_i psi_i] - w_clearance psi_c
+    - contact_penalty [contact]``.
+
+    The logarithm is ``math.log``'s, value by value: numpy's vectorised ``log`` may round the last bit
+    differently, and the shipped policies' training and figures used this one.
 
     Args:
-        error: Shape (n,) [m].
-        d_obs: Shape (n, n_obstacles) [m]; (n, 0) without obstacles.
-        contact: Shape (n,), bool.
-        config: The constants.
-        clearance: Shape (n,) or one value [m].
+        error: ``e = |p_t - p_e|`` [m], shape (n,).
+        d_obs: Per step and obstacle, the distance to the moving links [m] (the observation's ``d_obs``),
+            shape (n, n_obstacles); (n, 0) for the obstacle-free task.
+        contact: Whether the robot touches an obstacle, the table or itself, shape (n,), bool.
+        config: The constants (:class:`RewardConfig`; the paper's by default).
+        clearance: The robot's smallest distance to the table and to itself [m], shape (n,) or one value,
+            for ``w_clearance``.
     """
     e2 = error * error
     logs = np.fromiter(map(math.log, (e2 + config.tau_e).tolist()), dtype=float, count=len(e2))
-    penalty = np.zeros_like(e2)
-    for column in (1.0 - d_obs / config.d_max).T:  # summed one obstacle after another, like the sum() above
-        penalty = penalty + np.maximum(column, 0.0)
-    value = -(config.w1 * e2 + logs + config.w2 * penalty)
+    value = -(config.w1 * e2 + logs + config.w2 * obstacle_penalty(d_obs, config.d_max))
     if config.w_clearance:
         value = value - config.w_clearance * np.maximum(1.0 - np.asarray(clearance) / config.d_max, 0.0)
     if config.contact_penalty:
         value = np.where(contact, value - config.contact_penalty, value)
     return value
+
+
+def reach_reward(
+    error: float,
+    d_obs: Sequence[float] | np.ndarray = (),
+    contact: bool = False,
+    config: RewardConfig = RewardConfig(),
+    clearance: float = math.inf,
+) -> float:
+    """One step's reward: :func:`reach_rewards` of a batch of one.
+
+    Args:
+        error: ``e`` [m], >= 0.
+        d_obs: Per obstacle, the distance to the moving links [m]; empty for the obstacle-free task.
+        contact: Whether the robot touches an obstacle, the table or itself this step.
+        config: The constants.
+        clearance: The robot's smallest distance to the table and to itself [m].
+    """
+    d = np.asarray(d_obs, dtype=np.float64).reshape(1, -1)
+    return float(reach_rewards(np.array([float(error)]), d, np.array([bool(contact)]), config, clearance)[0])

@@ -4,8 +4,10 @@ through :mod:`ippo_ctrl._gymnasium`, as soon as Gymnasium itself is imported aft
 * ``ippo_ctrl/UR5eReach-v0``: :class:`UR5eReachEnv`, no obstacles, 16-value observation;
 * ``ippo_ctrl/UR5eReachObstacles-v0``: :class:`UR5eReachObstacles`, three obstacles, 19 values.
 
-``gymnasium.make(id, **kwargs)`` takes the arguments of :class:`UR5eReachEnv` (``mode``, ``action_mode``,
-``reward``, ...); :func:`make_vector_env` steps many copies in a few processes (:class:`BatchedVectorEnv`).
+``gymnasium.make(id, **settings)`` takes the settings of :class:`ReachConfig` (``mode``, ``action_mode``,
+``reward``, ...) and ``render_mode`` / ``render_size``; :func:`make_vector_env` steps many copies in a few
+processes (:class:`BatchedVectorEnv`). The training devices (``projection_m``, ``focus_targets``) live in
+:mod:`ippo_ctrl.training.envs.devices`.
 
 This package's own import is light: the env classes (which need pybullet for the physics mode) load on first
 use, so ``import ippo_ctrl`` and ``import ippo_ctrl.policy.features`` never pull in a simulator.
@@ -19,7 +21,7 @@ from typing import Any
 _LAZY = {
     "UR5eReachEnv": "ippo_ctrl.training.envs.reach",
     "UR5eReachObstacles": "ippo_ctrl.training.envs.reach",
-    "ReachConfig": "ippo_ctrl.training.envs.reach",
+    "ReachConfig": "ippo_ctrl.training.envs.config",
     "make_vector_env": "ippo_ctrl.training.envs.vector",
     "BatchedVectorEnv": "ippo_ctrl.training.envs.vector",
 }
@@ -34,8 +36,12 @@ ENV_IDS: dict[str, str] = {
 
 
 def register_envs() -> None:
-    """Register :data:`ENV_IDS` with Gymnasium (idempotent)."""
-    import gymnasium
+    """Register :data:`ENV_IDS` with Gymnasium (idempotent; nothing to do without Gymnasium, the ``train``
+    extra: the modules of this package that do not make envs still import)."""
+    try:
+        import gymnasium
+    except ImportError:
+        return
 
     for env_id, entry_point in ENV_IDS.items():
         if env_id not in gymnasium.registry:

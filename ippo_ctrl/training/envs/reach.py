@@ -1,11 +1,21 @@
 """The paper's reaching task as Gymnasium environments: ``UR5eReachEnv`` (16 values) and
 ``UR5eReachObstacles`` (three obstacles, 19 values).
 
-One episode: the arm starts at :data:`ippo_ctrl.scene.sampling.START_Q` (optionally perturbed), a target is drawn in
-the paper's workspace and, with obstacles, three spheres around it (:class:`ippo_ctrl.scene.sampling.SceneSampler`,
-driven by the env's seeded ``np_random``). Each step the policy moves the joints; the observation is
+One episode: the arm starts at :data:`ippo_ctrl.scene.sampling.START_Q`, a target is drawn in the paper's
+workspace and, with obstacles, three spheres around it (:class:`ippo_ctrl.scene.sampling.SceneSampler`, driven by
+the env's seeded ``np_random``). Each step the policy moves the joints; the observation is
 :class:`ippo_ctrl.policy.features.Features` at the joint positions the step ends at, the reward
-:func:`ippo_ctrl.training.reward.reach_reward` of the paper (or the authors' variant).
+:func:`ippo_ctrl.training.reward.reach_rewards` of the paper (or the authors' variant).
+
+**Settings.** ``UR5eReachEnv(render_mode, render_size=..., **settings)``: every setting is a field of
+:class:`ippo_ctrl.training.envs.config.ReachConfig` (an unknown name raises, listing them); the env's
+``config`` holds them. ``gymnasium.make(id, **settings)`` takes the same.
+
+**One step, one implementation.** :meth:`UR5eReachEnv.step_batch` steps many envs of the same settings at
+once: the action mapping, observation layout, reward and episode ends are computed on arrays for all of
+them, and only the joint motion and the distance queries run per env. :meth:`UR5eReachEnv.step` is that step
+for a batch of one. :class:`ippo_ctrl.training.envs.vector.BatchedVectorEnv` steps each process's group of
+envs this way.
 
 **Time.** One env step lasts ``dt_s = 0.05`` s (a 20 Hz policy). The physics mode integrates it in
 ``substeps = 4`` PyBullet steps of 12.5 ms; the joints follow a straight joint-space line from where they are
@@ -15,19 +25,20 @@ exceed what the shoulder's 150 N m can do in one step and end up to 0.08 rad sho
 would. Why 4: one joint turning at the 2 rad/s the actions allow moves the wrist about 2 cm per physics
 step (0.025 rad at the arm's 0.85 m reach), under an obstacle's 2.5 cm radius, so contacts are caught while
 shallow; 2 steps of 25 ms run ~1.5x faster but double that, and 12 steps of 1/240 s cost 2.5x more and
-track abrupt moves worse (the same torque limit over shorter steps). The
-authors' code ran 100 steps of 1/240 s (0.42 s) per action with a weak position gain, so their joints rarely
-reached a target within one step.
+track abrupt moves worse (the same torque limit over shorter steps). The authors' code ran 100 steps of
+1/240 s (0.42 s) per action with a weak position gain, so their joints rarely reached a target within one
+step.
 
 **Modes.** ``mode="physics"`` (default) simulates the arm in PyBullet: position-controlled joints with the
 model's effort limits as motor forces and its velocity limits as joint velocity clamps; collisions are
 PyBullet's contacts (robot-obstacle, robot-table, self). ``mode="kinematic"`` sets the joints to the step's
 target directly and never steps PyBullet (it is only loaded to render): kinematics from Pinocchio,
 collisions from Coal (:meth:`ippo_ctrl.robot.CollisionModel.min_distance` <= 0 over the same pairs). Both
-modes compute the observation with the same ``Features`` call, so the same joint positions give the same
-observation; they differ only where the physics cannot follow the target (effort limits, contacts).
+modes compute the observation the same way, so the same joint positions give the same observation; they
+differ only where the physics cannot follow the target (effort limits, contacts).
 
-**Actions.** Six values per step, one per joint.
+**Actions.** Six values per step, one per joint, mapped to a joint target [rad] by
+:meth:`ippo_ctrl.policy.action.ActionSpec.joint_target` (the Controller's mapping too):
 
 * ``action_mode="delta"`` (default): ``a`` in [-1, 1]^6, the joint increment ``max_delta_rad * a`` from the
   measured joint positions, at most 0.1 rad per step (2 rad/s at 20 Hz, within the UR5e's 3.14 rad/s).
@@ -39,14 +50,14 @@ observation; they differ only where the physics cannot follow the target (effort
   speed limit: each step moves at most ``v_max * dt_s`` toward it. This is how the authors' inference
   wrapper used their policy.
 
-Targets are clipped to the joint position limits in both modes.
+Targets are clipped to the joint position limits in both modes. The training devices
+(:mod:`ippo_ctrl.training.envs.devices`: ``projection_m``, ``focus_targets``) are off by default.
 
 **Episode end.** ``terminated`` when the error falls below ``success_threshold_m`` (1 mm: the paper's
 training termination) or, with ``terminate_on_collision`` (default), on any collision; ``truncated`` after
-``episode_steps`` (100) steps. ``info`` holds ``error`` [m], ``is_success``, ``collision`` and
-``min_clearance`` [m] (the smallest signed distance over every robot-obstacle, robot-table and self pair,
-from Coal, in both modes) and ``shielded`` (the step was refused by the optional table/self ``shield``, or
-changed by the optional ``projection_m``).
+``episode_steps`` (100) steps. ``info`` holds ``error`` [m], ``is_success``, ``collision``, ``min_clearance``
+[m] (the smallest signed distance over every robot-obstacle, robot-table and self pair, from Coal, in both
+modes) and ``shielded`` (the step projection, ``projection_m``, changed the step).
 
 ``reset(options=...)`` accepts ``{"q": joint positions, "target": xyz, "obstacles": [Sphere, ...]}`` to place
 a scene by hand (each key optional; the rest is drawn as usual).
@@ -58,7 +69,6 @@ import functools
 import math
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from typing import Any, ClassVar, NamedTuple
 
 import gymnasium as gym
@@ -67,154 +77,30 @@ from gymnasium import spaces
 
 from ippo_ctrl import _validate
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError
-from ippo_ctrl.policy.clearance import ClearanceLayer, StepProjection, step_bounds
-from ippo_ctrl.policy.features import (
-    ERROR_INDEX,
-    GEOMETRY_VALUES,
-    OBSTACLE_FEATURES,
-    Features,
-    assemble_rows,
-    observation_size,
-)
+from ippo_ctrl.policy.action import ActionSpec
+from ippo_ctrl.policy.features import GEOMETRY_VALUES, Features, assemble_rows, observation_size
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import RobotModel
-from ippo_ctrl.scene.sampling import START_Q, SceneSampler, Workspace
+from ippo_ctrl.scene.sampling import START_Q, SceneSampler
 from ippo_ctrl.scene.shapes import Sphere
-from ippo_ctrl.training.reward import RewardConfig, reach_reward, reach_rewards, reward_config
+from ippo_ctrl.training.envs.config import MODES, ReachConfig
+from ippo_ctrl.training.envs.devices import FOCUS_WORKSPACE, TRAINING_ONLY, FocusTargets, Projection
+from ippo_ctrl.training.reward import reach_rewards
 
-MODES = ("physics", "kinematic")
-ACTION_MODES = ("delta", "absolute")
-PROJECTION_ROWS = ("pairs", "observation")
+__all__ = [
+    "FOCUS_WORKSPACE",
+    "MODES",
+    "RESET_OPTIONS",
+    "TRAINING_ONLY",
+    "ReachConfig",
+    "StepBatch",
+    "UR5eReachEnv",
+    "UR5eReachObstacles",
+    "shared_robot",
+]
+
 RESET_OPTIONS = ("q", "target", "obstacles")
-#: Settings that only shape training and are reset to their defaults for evaluation.
-TRAINING_ONLY: dict[str, Any] = {
-    "start_noise_rad": 0.0,
-    "replay_collisions": 0.0,
-    "projection_m": 0.0,
-    "focus_targets": 0.0,
-}
-#: Where ``focus_targets`` draws targets: the far, low shell of the workspace, where the arm reaches out
-#: across the table (0.80-0.95 m from the base, 5-15 cm above the table).
-FOCUS_WORKSPACE = Workspace(r_min=0.80, r_max=0.95, z_min=0.05, z_max=0.15)
-#: How many collision scenes ``replay_collisions`` keeps.
-REPLAY_SCENES = 64
 _D_OBS_START = observation_size(0)  # the observation's d_obs values start here
-
-
-@dataclass(frozen=True)
-class ReachConfig:
-    """Settings of a reaching env; see the module docstring for what each does.
-
-    Attributes:
-        n_obstacles: 0 (16-value observation) or more (16 + n values); the paper uses 3.
-        mode: ``"physics"`` (PyBullet) or ``"kinematic"`` (joints set directly, Pinocchio and Coal only).
-        action_mode: ``"delta"`` (bounded joint increments) or ``"absolute"`` (joint targets).
-        max_delta_rad: Largest joint increment per step in delta mode [rad].
-        a_max_rad: Bound of the absolute joint targets [rad] (paper: 3.14).
-        dt_s: Duration of one env step [s].
-        substeps: PyBullet steps per env step in physics mode (each lasts ``dt_s / substeps``).
-        solver_iterations: PyBullet constraint-solver iterations per physics step.
-        episode_steps: Steps before ``truncated`` (paper: 100).
-        success_threshold_m: Error below which the episode ends as a success [m] (paper's training: 1 mm).
-        terminate_on_collision: End the episode on any collision.
-        reward: The reward constants (paper's by default).
-        start_noise_rad: Half-width of a uniform perturbation of every joint of the start pose [rad];
-            0 starts every episode at ``START_Q`` like the authors' code.
-        shield: Refuse a step whose joint target would bring the robot into contact with the table or with
-            itself: the joints stay where they are and ``info["shielded"]`` is True. The paper's test added
-            joint constraints against exactly these collisions; the Controller's safety filter does the same
-            job in deployment. Obstacles are never shielded: avoiding them is the learned skill. Off by default.
-        robot: Shipped robot description (``"ur5e"``: TCP at the flange).
-        obstacle_features: ``"distance"`` (the paper's ``d_obs``, 16 + n values), ``"geometry"`` (also each
-            obstacle's position relative to the nearest link point and to the TCP, 16 + 7 n values) or
-            ``"gradient"`` (also each distance's gradient with respect to the joints, 16 + 7 n values); see
-            :mod:`ippo_ctrl.policy.features`.
-        replay_collisions: Probability that a reset without options replays a scene (start pose, target,
-            obstacles) whose episode had a collision, instead of drawing a new one: the last
-            ``REPLAY_SCENES`` such scenes are kept, each replayed once (a collision adds it again). A
-            training device (the hard scenes are a small share of the steps otherwise); evaluation turns it
-            off (:data:`TRAINING_ONLY`), and a reset with a seed empties the store, so that runs stay
-            reproducible from any seeded reset. 0 by default.
-        projection_m: 0 (off) or a clearance [m]: each step's joint increment is replaced by the nearest one
-            whose first-order distances keep every robot-obstacle, robot-table and self pair this far apart
-            (:class:`ippo_ctrl.policy.clearance.StepProjection`), before the ``shield``; ``info["shielded"]``
-            says the step was changed. A training device, turned off for evaluation (:data:`TRAINING_ONLY`).
-        projection_penalty: Subtracted from the reward per ``max_delta_rad`` of change the projection made
-            (the Euclidean norm of the joint increment's change, divided by ``max_delta_rad``).
-        projection_rows: Which rows the projection keeps: ``"pairs"`` (every pair in reach, from the
-            collision model) or ``"observation"`` (one row per obstacle from the observation's distance
-            gradients, and the table and self pairs' rows at its joint positions:
-            :class:`ippo_ctrl.policy.clearance.ClearanceLayer`, which needs delta actions and, with obstacles,
-            ``obstacle_features="gradient"``). With ``"observation"`` a policy trained here is exported with
-            the layer (``clearance_layer`` in its ``config.json``) and applies it itself,
-            so evaluation, which turns the env's projection off, scores the policy that was trained.
-        focus_targets: Probability that a reset without options draws its scene's target from
-            :data:`FOCUS_WORKSPACE` (the far, low shell where reaching across the table is hardest) instead of
-            the whole workspace. A training device for the scenes the uniform draw rarely gives; evaluation
-            turns it off (:data:`TRAINING_ONLY`). 0 by default.
-    """
-
-    n_obstacles: int = 0
-    mode: str = "physics"
-    action_mode: str = "delta"
-    max_delta_rad: float = 0.1
-    a_max_rad: float = 3.14
-    dt_s: float = 0.05
-    substeps: int = 4
-    solver_iterations: int = 50
-    episode_steps: int = 100
-    success_threshold_m: float = 1e-3
-    terminate_on_collision: bool = True
-    reward: RewardConfig = field(default_factory=RewardConfig)
-    start_noise_rad: float = 0.0
-    robot: str = "ur5e"
-    shield: bool = False
-    obstacle_features: str = "distance"
-    replay_collisions: float = 0.0
-    projection_m: float = 0.0
-    projection_penalty: float = 0.0
-    projection_rows: str = "pairs"
-    focus_targets: float = 0.0
-
-    def __post_init__(self) -> None:
-        _validate.known_name(self.mode, MODES, "mode")
-        _validate.known_name(self.obstacle_features, OBSTACLE_FEATURES, "obstacle_features")
-        _validate.known_name(self.action_mode, ACTION_MODES, "action_mode")
-        for name in ("n_obstacles", "substeps", "solver_iterations", "episode_steps"):
-            value = getattr(self, name)
-            low = 0 if name == "n_obstacles" else 1
-            if not (isinstance(value, int) and not isinstance(value, bool) and value >= low):
-                raise ConfigurationError(f"ReachConfig.{name} must be an int >= {low}. Got: {value!r}")
-        for name in ("max_delta_rad", "a_max_rad", "dt_s", "success_threshold_m"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0.0):
-                raise ConfigurationError(f"ReachConfig.{name} must be a finite number > 0. Got: {value!r}")
-        for name in ("replay_collisions", "focus_targets"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and 0.0 <= value <= 1.0):
-                raise ConfigurationError(f"ReachConfig.{name} must be in [0, 1]. Got: {value!r}")
-        for name in ("projection_m", "projection_penalty"):
-            value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0.0):
-                raise ConfigurationError(f"ReachConfig.{name} must be a finite number >= 0. Got: {value!r}")
-        _validate.known_name(self.projection_rows, PROJECTION_ROWS, "projection_rows")
-        if self.projection_rows == "observation" and (
-            (self.n_obstacles and self.obstacle_features != "gradient") or self.action_mode != "delta"
-        ):
-            raise ConfigurationError(
-                "ReachConfig.projection_rows='observation' needs action_mode='delta' and, with obstacles, "
-                f"obstacle_features='gradient'. Got: {self.n_obstacles} obstacles, {self.obstacle_features!r}, "
-                f"{self.action_mode!r}"
-            )
-        if not (isinstance(self.start_noise_rad, int | float) and 0.0 <= self.start_noise_rad <= math.pi):
-            raise ConfigurationError(f"ReachConfig.start_noise_rad must be in [0, pi]. Got: {self.start_noise_rad!r}")
-        if not isinstance(self.reward, RewardConfig):
-            raise ConfigurationError(f"ReachConfig.reward must be a RewardConfig. Got: {type(self.reward).__name__}")
-        if self.dt_s / self.substeps > 0.05:
-            raise ConfigurationError(
-                f"physics steps longer than 0.05 s are unstable: dt_s / substeps must be <= 0.05 s. "
-                f"Got: {self.dt_s} / {self.substeps}"
-            )
 
 
 @functools.cache
@@ -255,13 +141,20 @@ class StepBatch(NamedTuple):
     infos: dict[str, np.ndarray]  #: each info key (see the module docstring) -> its values, shape (n,)
 
 
-def _measure(
-    envs: Sequence[UR5eReachEnv], q: np.ndarray, contacts: np.ndarray | None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Observations (n, size) float64, errors (n,), clearances (n,) and collisions (n,) of ``envs[i]`` at
-    joint positions ``q[i]``; ``contacts`` are the physics' collisions (None: from Coal's clearance).
+class _Measured(NamedTuple):
+    """The observations of ``n`` envs and what the step's end and its info read from them."""
 
-    Row ``i`` equals ``envs[i].features(q[i], target)`` exactly: the same
+    obs64: np.ndarray  #: (n, observation size) float64
+    error: np.ndarray  #: (n,) [m]
+    clearance: np.ndarray  #: (n,) the smallest signed distance over the env's pairs [m]
+    collision: np.ndarray  #: (n,) bool
+
+
+def _measure(envs: Sequence[UR5eReachEnv], q: np.ndarray, contacts: np.ndarray | None) -> _Measured:
+    """What ``envs[i]`` observes at joint positions ``q[i]`` [rad], shape (n, nq); ``contacts`` are the
+    physics' collisions, (n,) bool (None: Coal's clearance <= 0).
+
+    Row ``i`` of the observations equals ``envs[i].features(q[i], target)`` exactly: the same
     :meth:`ippo_ctrl.policy.features.Features.parts` per env, then one
     :func:`ippo_ctrl.policy.features.assemble_rows` for all."""
     cfg = envs[0].config
@@ -282,13 +175,23 @@ def _measure(
     extra = () if not m else (d_obs,) if geometry is None else (d_obs, geometry)
     obs64, error = assemble_rows(q, ee, targets, *extra)
     collided = clearance <= 0.0 if contacts is None else contacts
-    return obs64, error, clearance, collided
+    return _Measured(obs64, error, clearance, collided)
 
 
-@functools.cache
-def _interned(config: ReachConfig) -> ReachConfig:
-    """The first-made of the configs equal to ``config``: envs with the same settings share one object."""
-    return config
+def _infos(
+    measured: _Measured, config: ReachConfig, shielded: np.ndarray | None = None
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Whether each env reached the target, and the step's infos (see the module docstring) as arrays."""
+    success = measured.error < config.success_threshold_m
+    n = success.shape[0]
+    infos = {
+        "error": measured.error,
+        "is_success": success,
+        "collision": measured.collision,
+        "min_clearance": measured.clearance,
+        "shielded": np.zeros(n, dtype=bool) if shielded is None else shielded,
+    }
+    return success, infos
 
 
 class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -296,123 +199,53 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
 
     Args:
         render_mode: ``None``, ``"rgb_array"`` (TinyRenderer, headless) or ``"human"`` (PyBullet GUI).
-        n_obstacles: Obstacle spheres per scene (observation size 16 + n).
-        mode: ``"physics"`` or ``"kinematic"``.
-        action_mode: ``"delta"`` or ``"absolute"``.
-        max_delta_rad, a_max_rad, dt_s, substeps, solver_iterations, episode_steps, success_threshold_m,
-        terminate_on_collision, start_noise_rad, robot, shield, obstacle_features, replay_collisions,
-            projection_m, projection_penalty, projection_rows, focus_targets: See :class:`ReachConfig`.
-        reward: ``"paper"``, ``"authors"``, a :class:`ippo_ctrl.training.reward.RewardConfig` or a mapping of its
-            fields.
         render_size: Image size (width, height) [pixels] for ``"rgb_array"``.
+        settings: Fields of :class:`ReachConfig` (``mode``, ``n_obstacles``, ``action_mode``, ``reward``, ...);
+            ``reward`` may be ``"paper"``, ``"authors"``, a :class:`ippo_ctrl.training.reward.RewardConfig`
+            or a mapping of its fields. An unknown name raises :class:`ConfigurationError`.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": 20}
 
     def __init__(
-        self,
-        render_mode: str | None = None,
-        *,
-        n_obstacles: int = 0,
-        mode: str = "physics",
-        action_mode: str = "delta",
-        max_delta_rad: float = 0.1,
-        a_max_rad: float = 3.14,
-        dt_s: float = 0.05,
-        substeps: int = 4,
-        solver_iterations: int = 50,
-        episode_steps: int = 100,
-        success_threshold_m: float = 1e-3,
-        terminate_on_collision: bool = True,
-        reward: str | RewardConfig | Mapping[str, float] = "paper",
-        start_noise_rad: float = 0.0,
-        robot: str = "ur5e",
-        shield: bool = False,
-        obstacle_features: str = "distance",
-        replay_collisions: float = 0.0,
-        projection_m: float = 0.0,
-        projection_penalty: float = 0.0,
-        projection_rows: str = "pairs",
-        focus_targets: float = 0.0,
-        render_size: tuple[int, int] = (480, 360),
+        self, render_mode: str | None = None, *, render_size: tuple[int, int] = (480, 360), **settings: Any
     ) -> None:
         if render_mode is not None:
             _validate.known_name(render_mode, self.metadata["render_modes"], "render_mode")
         self.render_mode = render_mode
-        self.config = cfg = _interned(
-            ReachConfig(
-                n_obstacles=n_obstacles,
-                mode=mode,
-                action_mode=action_mode,
-                max_delta_rad=max_delta_rad,
-                a_max_rad=a_max_rad,
-                dt_s=dt_s,
-                substeps=substeps,
-                solver_iterations=solver_iterations,
-                episode_steps=episode_steps,
-                success_threshold_m=success_threshold_m,
-                terminate_on_collision=terminate_on_collision,
-                reward=reward_config(reward),
-                start_noise_rad=start_noise_rad,
-                robot=robot,
-                shield=shield,
-                obstacle_features=obstacle_features,
-                replay_collisions=replay_collisions,
-                projection_m=projection_m,
-                projection_penalty=projection_penalty,
-                projection_rows=projection_rows,
-                focus_targets=focus_targets,
-            )
-        )
+        self.config = cfg = ReachConfig.from_settings(settings)
         if len(render_size) != 2 or min(render_size) < 1:
             raise ConfigurationError(f"render_size must be (width, height) >= 1 pixel. Got: {render_size!r}")
         self.render_size = (int(render_size[0]), int(render_size[1]))
         self.metadata = {**self.metadata, "render_fps": 1.0 / cfg.dt_s}
 
         self.robot = shared_robot(cfg.robot)
-        nq = self.robot.nq
         limits = self.robot.limits
-        self._lower, self._upper = limits.lower.copy(), limits.upper.copy()
-        self._step_limit = limits.velocity * cfg.dt_s  # largest joint move per step [rad], (nq,)
-        if cfg.action_mode == "delta" and cfg.max_delta_rad > float(self._step_limit.min()) + 1e-12:
+        self._lower, self._upper, self._velocity = limits.lower.copy(), limits.upper.copy(), limits.velocity.copy()
+        #: How an action becomes a joint target (the Controller's mapping).
+        self.action_spec = ActionSpec.from_settings(vars(cfg))
+        step_limit = float(self._velocity.min()) * cfg.dt_s
+        if cfg.action_mode == "delta" and cfg.max_delta_rad > step_limit + 1e-12:
             raise ConfigurationError(
-                f"max_delta_rad must be <= the joints' speed limit times dt_s ({self._step_limit.min():.4f} rad). "
+                f"max_delta_rad must be <= the joints' speed limit times dt_s ({step_limit:.4f} rad). "
                 f"Got: {cfg.max_delta_rad}"
             )
         self._sampler = SceneSampler(self.robot, n_obstacles=cfg.n_obstacles, q_start=START_Q)
-        self._focus_sampler = (
-            SceneSampler(self.robot, n_obstacles=cfg.n_obstacles, workspace=FOCUS_WORKSPACE, q_start=START_Q)
-            if cfg.focus_targets
-            else None
-        )
+        self._focus = FocusTargets(self.robot, cfg.n_obstacles, cfg.focus_targets) if cfg.focus_targets else None
         # Until the first reset, the obstacles wait far from the robot.
         parked = [Sphere(np.array([10.0, 10.0 + i, 10.0]), self._sampler.region.radius) for i in range(cfg.n_obstacles)]
         self._collision = CollisionModel(self.robot, parked) if cfg.n_obstacles else _shared_structure(cfg.robot)
         self._features = Features(self.robot, self._collision if cfg.n_obstacles else None, cfg.obstacle_features)
-        self._reward = cfg.reward
-        # The reward's table and self clearance term, and the shield, need those pairs alone (no obstacles).
-        self._structure = _shared_structure(cfg.robot) if cfg.reward.w_clearance or cfg.shield else None
-        self._projection = StepProjection(self.robot, self._collision, cfg.projection_m) if cfg.projection_m else None
+        # The reward's table and self clearance term needs those pairs alone (no obstacles).
+        self._structure = _shared_structure(cfg.robot) if cfg.reward.w_clearance else None
+        self._projection = Projection(cfg, self.robot, self._collision) if cfg.projection_m else None
         #: The layer a policy trained here applies itself (``projection_rows="observation"``), else None.
-        self.clearance_layer = (
-            ClearanceLayer(
-                cfg.projection_m,
-                cfg.max_delta_rad,
-                tuple(self._lower.tolist()),
-                tuple(self._upper.tolist()),
-                cfg.n_obstacles,
-                robot=cfg.robot,
-            )
-            if cfg.projection_m and cfg.projection_rows == "observation"
-            else None
-        )
+        self.clearance_layer = self._projection.layer if self._projection is not None else None
 
-        bound = 1.0 if cfg.action_mode == "delta" else cfg.a_max_rad
-        self.action_space = spaces.Box(-bound, bound, shape=(nq,), dtype=np.float32)
+        bound = self.action_spec.bound
+        self.action_space = spaces.Box(-bound, bound, shape=(self.robot.nq,), dtype=np.float32)
         low, high = _bounds(self.robot, cfg.n_obstacles, cfg.obstacle_features)
         self.observation_space = spaces.Box(low, high, dtype=np.float32)
-        self._a_low, self._a_high = -bound, bound
-        self._obs_size = observation_size(cfg.n_obstacles, cfg.obstacle_features)
 
         self._sim: Any = None  # PyBulletSim of the physics mode, or the one that renders the kinematic mode
         self._sim_obstacles: tuple[Sphere, ...] | None = None
@@ -422,13 +255,8 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
 
         self._q = np.array(START_Q, dtype=float)
         self._target = np.zeros(3)
-        self._obs64 = np.zeros(self._obs_size)
+        self._obs64 = np.zeros(observation_size(cfg.n_obstacles, cfg.obstacle_features))
         self._steps = 0
-        self._start = self._q.copy()  # the episode's start pose
-        self._kept = False
-        self._replay: list[tuple[np.ndarray, np.ndarray, tuple[Sphere, ...]]] = []  # collision scenes
-
-    # -- construction helpers ---------------------------------------------------------------------------------
 
     def _make_sim(self, gui: bool) -> Any:
         from ippo_ctrl.sim import PyBulletSim, SimConfig
@@ -470,101 +298,55 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         if unknown:
             raise InvalidInputError(f"unknown reset options {unknown}. Expected some of: {', '.join(RESET_OPTIONS)}")
         cfg, rng = self.config, self.np_random
-        if seed is not None:
-            self._replay.clear()
         sampler = self._sampler
-        if self._focus_sampler is not None and not options and rng.random() < cfg.focus_targets:
-            sampler = self._focus_sampler
+        if self._focus is not None and not options:
+            sampler = self._focus.pick(sampler, rng)
         scene = sampler.sample(rng)
-        if not options and self._replay and cfg.replay_collisions and rng.random() < cfg.replay_collisions:
-            q_start, replay_target, replay_obstacles = self._replay.pop(int(rng.integers(len(self._replay))))
-            options = {"q": q_start, "target": replay_target, "obstacles": replay_obstacles}
         target = _validate.vector(options["target"], 3, "options['target']") if "target" in options else scene.target
         obstacles = tuple(options["obstacles"]) if "obstacles" in options else scene.obstacles
         if len(obstacles) != cfg.n_obstacles:
             raise InvalidInputError(f"options['obstacles'] must hold {cfg.n_obstacles} spheres. Got: {len(obstacles)}")
         if cfg.n_obstacles:
             self._collision.set_obstacles(obstacles)
-        q0 = self.robot.check_q(options["q"], "options['q']").copy() if "q" in options else self._start_pose(rng)
+        if "q" in options:
+            q0 = self.robot.check_q(options["q"], "options['q']").copy()
+        else:
+            q0 = np.array(START_Q, dtype=float)
 
-        self._start = q0.copy()
-        self._kept = False  # whether this episode's scene is in the replay store
         self._target = target.copy()
         self._steps = 0
-        collision = None  # kinematic: from Coal, in _observe
+        contacts = None  # kinematic: from Coal, in _measure
         if cfg.mode == "physics":
             sim = self._sim
             sim.reset_joints(q0)
             self._sync_scene(sim)
             q0 = sim.joint_positions()
-            collision = sim.detect_contacts().any
-        obs, info = self._observe(q0, collision)
+            contacts = np.array([sim.detect_contacts().any])
+        measured = _measure((self,), q0[None], contacts)
+        self._q, self._obs64 = q0, measured.obs64[0]
+        _, infos = _infos(measured, cfg)
         if self.render_mode == "human":
             self.render()
-        return obs, info
+        return self._obs64.astype(np.float32), {key: values[0].item() for key, values in infos.items()}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """One step: :meth:`step_batch` of this env alone."""
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (self.robot.nq,):
             raise InvalidInputError(f"action must have shape ({self.robot.nq},). Got: {a.shape}")
-        if not math.isfinite(sum(a.tolist())):
-            raise InvalidInputError(f"action must be finite. Got: {a.tolist()}")
-        a = np.minimum(np.maximum(a, self._a_low), self._a_high)
-        cfg, q = self.config, self._q
-        if cfg.action_mode == "delta":
-            dq = cfg.max_delta_rad * a
-        else:
-            dq = np.minimum(np.maximum(a - q, -self._step_limit), self._step_limit)
-        q_target = np.minimum(np.maximum(q + dq, self._lower), self._upper)
-        projected, penalty = False, 0.0
-        if self._projection is not None:
-            q_target, projected, penalty = self._project(q, q_target)
-        shielded = cfg.shield and self._structure is not None and self._structure.min_distance(q_target) <= 0.0
-        if shielded:
-            q_target = q
-        shielded = shielded or projected
-
-        if cfg.mode == "physics":
-            sim = self._sim
-            sim.move_to(q_target, cfg.substeps, start=q)
-            q_new = sim.joint_positions()
-            collision = sim.contacts().any
-        else:
-            q_new = q_target
-            collision = None  # from Coal, in _observe
-        obs, info = self._observe(q_new, collision)
-        info["shielded"] = shielded
-        self._steps += 1
-        d_obs = self._obs64[_D_OBS_START : _D_OBS_START + cfg.n_obstacles].tolist()
-        if self._structure is None:
-            clearance = math.inf
-        elif self._structure is self._collision:  # no obstacles: _observe just measured the same pairs at q_new
-            clearance = info["min_clearance"]
-        else:
-            clearance = self._structure.min_distance(q_new)
-        reward = reach_reward(info["error"], d_obs, info["collision"], self._reward, clearance)
-        if projected:
-            reward -= penalty
-        terminated = info["is_success"] or (cfg.terminate_on_collision and info["collision"])
-        if info["collision"]:
-            self._keep_for_replay()
-        truncated = self._steps >= cfg.episode_steps and not terminated
-        if self.render_mode == "human":
-            self.render()
-        return obs, reward, terminated, truncated, info
+        out = self.step_batch((self,), a[None])
+        info = {key: values[0].item() for key, values in out.infos.items()}
+        return out.obs[0], float(out.reward[0]), bool(out.terminated[0]), bool(out.truncated[0]), info
 
     @staticmethod
     def step_batch(envs: Sequence[UR5eReachEnv], actions: np.ndarray) -> StepBatch:
-        """Step every env of ``envs`` at once, env ``i`` with ``actions[i]``: the same result, value for value,
-        as ``envs[i].step(actions[i])`` one after another (the infos as arrays), with the arithmetic done once
-        for all of them; only the joint motion and the distance queries run per env. In one process
-        (``benchmarks/bench_env.py``, 2026-12-18) 64 kinematic envs stepped this way run at 1.45x (obstacles)
-        and 1.95x (no obstacles) one env's steps per second, 8-32 physics envs at 1.0-1.15x. For one env
-        ``step`` is faster: numpy's cost per call outweighs the arithmetic of six values.
+        """Step every env of ``envs`` at once, env ``i`` with ``actions[i]``: the action mapping, observation
+        layout, reward and episode ends on arrays for all of them; only the joint motion and the distance
+        queries run per env. The batched step pays numpy's cost per call once for the group, so it gains
+        with the group's size; for one env it costs more than scalar arithmetic would.
 
         Every env must have the same settings (``config``) and be stepped here, not through wrappers that
-        change a step. :class:`ippo_ctrl.training.envs.vector.BatchedVectorEnv` steps each group of envs this way.
-        Episodes that end are not reset here.
+        change a step. Episodes that end are not reset here.
 
         Args:
             envs: Envs of one class with the same settings, each reset.
@@ -572,33 +354,24 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
         """
         env0 = envs[0]
         cfg, nq, n = env0.config, env0.robot.nq, len(envs)
-        if any(env.config is not cfg for env in envs):  # equal settings are one object (_interned)
+        if any(env.config is not cfg for env in envs):  # equal settings are one object (ReachConfig.from_settings)
             raise ConfigurationError("step_batch: every env must have the same settings (config)")
         a = np.asarray(actions, dtype=np.float64)
         if a.shape != (n, nq):
             raise InvalidInputError(f"actions must have shape ({n}, {nq}). Got: {a.shape}")
-        if not np.isfinite(a).all():
+        if not math.isfinite(a.sum()) and not np.isfinite(a).all():  # the sum alone may overflow
             row = int(np.flatnonzero(~np.isfinite(a).all(axis=1))[0])
             where = "" if n == 1 else f" (env {row})"
             raise InvalidInputError(f"action must be finite{where}. Got: {a[row].tolist()}")
-        a = np.minimum(np.maximum(a, env0._a_low), env0._a_high)
         q = np.array([env._q for env in envs])
-        if cfg.action_mode == "delta":
-            dq = cfg.max_delta_rad * a
-        else:
-            dq = np.minimum(np.maximum(a - q, -env0._step_limit), env0._step_limit)
-        q_target = np.minimum(np.maximum(q + dq, env0._lower), env0._upper)
+        q_target = env0.action_spec.joint_target(q, a, env0._lower, env0._upper, env0._velocity)
         shielded = np.zeros(n, dtype=bool)
-        penalty = np.zeros(n)
+        penalty = None
         if env0._projection is not None:
+            penalty = np.zeros(n)
             for i, env in enumerate(envs):
-                q_target[i], shielded[i], penalty[i] = env._project(q[i], q_target[i])
-        structure = env0._structure
-        if cfg.shield and structure is not None:
-            for i in range(n):
-                if structure.min_distance(q_target[i]) <= 0.0:
-                    q_target[i] = q[i]
-                    shielded[i] = True
+                assert env._projection is not None
+                q_target[i], shielded[i], penalty[i] = env._projection(q[i], q_target[i], env._obs64)
 
         contacts = None  # kinematic: from Coal, in _measure
         if cfg.mode == "physics":
@@ -611,93 +384,31 @@ class UR5eReachEnv(gym.Env[np.ndarray, np.ndarray]):
                 contacts[i] = sim.contacts().any
         else:
             q_new = q_target
-        obs64, error, clearance, collision = _measure(envs, q_new, contacts)
+        measured = _measure(envs, q_new, contacts)
 
-        d_obs = obs64[:, _D_OBS_START : _D_OBS_START + cfg.n_obstacles]
+        structure = env0._structure
         table_self: np.ndarray | float
         if structure is None:
             table_self = math.inf
         elif structure is env0._collision:  # no obstacles: _measure just measured the same pairs at q_new
-            table_self = clearance
+            table_self = measured.clearance
         else:
             table_self = np.array([structure.min_distance(qi) for qi in q_new])
-        reward = reach_rewards(error, d_obs, collision, env0._reward, table_self)
-        if env0._projection is not None:
+        d_obs = measured.obs64[:, _D_OBS_START : _D_OBS_START + cfg.n_obstacles]
+        reward = reach_rewards(measured.error, d_obs, measured.collision, cfg.reward, table_self)
+        if penalty is not None:
             reward = reward - penalty  # 0 where the projection left the step alone
-        success = error < cfg.success_threshold_m
-        terminated = success | collision if cfg.terminate_on_collision else success
+        success, infos = _infos(measured, cfg, shielded)
+        terminated = success | measured.collision if cfg.terminate_on_collision else success
         steps = np.empty(n, dtype=np.int64)
         for i, env in enumerate(envs):
-            env._q, env._obs64 = q_new[i], obs64[i]
+            env._q, env._obs64 = q_new[i], measured.obs64[i]
             env._steps += 1
             steps[i] = env._steps
-            if collision[i]:
-                env._keep_for_replay()
             if env.render_mode == "human":
                 env.render()
         truncated = (steps >= cfg.episode_steps) & ~terminated
-        infos = {
-            "error": error,
-            "is_success": success,
-            "collision": collision,
-            "min_clearance": clearance,
-            "shielded": shielded,
-        }
-        return StepBatch(obs64.astype(np.float32), reward, terminated, truncated, infos)
-
-    def _observe(self, q: np.ndarray, collision: bool | None) -> tuple[np.ndarray, dict[str, Any]]:
-        """Observation and info at joint positions ``q``; ``collision=None`` takes it from Coal."""
-        self._q = q
-        obs64 = self._features(q, self._target)
-        self._obs64 = obs64
-        clearance = self._collision.min_distance(q)
-        error = float(obs64[ERROR_INDEX])
-        if collision is None:
-            collision = clearance <= 0.0
-        info = {
-            "error": error,
-            "is_success": error < self.config.success_threshold_m,
-            "collision": bool(collision),
-            "min_clearance": clearance,
-            "shielded": False,
-        }
-        return obs64.astype(np.float32), info
-
-    def _project(self, q: np.ndarray, q_target: np.ndarray) -> tuple[np.ndarray, bool, float]:
-        """``projection_m``: the projected joint target, whether it differs from ``q_target``, and the penalty."""
-        cfg = self.config
-        dq = q_target - q
-        bound = cfg.max_delta_rad if cfg.action_mode == "delta" else self._step_limit
-        lb, ub = step_bounds(q, dq, self._lower, self._upper, bound)
-        assert self._projection is not None
-        if self.clearance_layer is not None:
-            safe = self.clearance_layer.increment(self._obs64, dq, lb, ub)
-        else:
-            safe = self._projection(q, dq, lb, ub)
-        if safe is dq:
-            return q_target, False, 0.0
-        change = float(np.linalg.norm(safe - dq))
-        return q + safe, change > 0.0, cfg.projection_penalty * change / cfg.max_delta_rad
-
-    def _keep_for_replay(self) -> None:
-        """This episode collided: with ``replay_collisions``, keep its scene for a replay (once per episode)."""
-        if self.config.replay_collisions and not self._kept:
-            self._replay.append((self._start, self._target.copy(), self.obstacles))
-            del self._replay[:-REPLAY_SCENES]
-            self._kept = True
-
-    def _start_pose(self, rng: np.random.Generator) -> np.ndarray:
-        """START_Q, perturbed by up to ``start_noise_rad`` per joint where that leaves the robot clear."""
-        q0 = np.array(START_Q, dtype=float)
-        noise = self.config.start_noise_rad
-        if noise == 0.0:
-            return q0
-        margin = self._sampler.region.start_clearance
-        for _ in range(100):
-            q = np.minimum(np.maximum(q0 + rng.uniform(-noise, noise, size=q0.shape), self._lower), self._upper)
-            if self._collision.min_distance(q) >= margin:
-                return q
-        return q0
+        return StepBatch(measured.obs64.astype(np.float32), reward, terminated, truncated, infos)
 
     # -- rendering --------------------------------------------------------------------------------------------
 
@@ -741,5 +452,5 @@ class UR5eReachObstacles(UR5eReachEnv):
     Takes the arguments of :class:`UR5eReachEnv`; ``n_obstacles`` defaults to 3.
     """
 
-    def __init__(self, render_mode: str | None = None, *, n_obstacles: int = 3, **kwargs: Any) -> None:
-        super().__init__(render_mode, n_obstacles=n_obstacles, **kwargs)
+    def __init__(self, render_mode: str | None = None, **settings: Any) -> None:
+        super().__init__(render_mode, **{"n_obstacles": 3, **settings})

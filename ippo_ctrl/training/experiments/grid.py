@@ -26,7 +26,6 @@ task the shipped IPPO policies were trained on.
 
 from __future__ import annotations
 
-import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +33,7 @@ from typing import Any
 
 from ippo_ctrl._resources import data_dir
 from ippo_ctrl.exceptions import ConfigurationError
+from ippo_ctrl.policy import folder
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -131,7 +131,7 @@ class Grid:
 def _task(name: str, overrides: dict[str, Any]) -> Task:
     if name not in TASKS:
         raise ConfigurationError(f"unknown task {name!r}. Expected one of: {', '.join(TASKS)}")
-    meta = json.loads((data_dir("policies") / TASKS[name] / "config.json").read_text())
+    meta = folder.read_meta(data_dir("policies") / TASKS[name])
     unknown = set(overrides) - {"env_id", "env_kwargs"}
     if unknown:
         got = ", ".join(sorted(unknown))

@@ -27,6 +27,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from ippo_ctrl.exceptions import ConfigurationError
+from ippo_ctrl.policy import folder as policy_folder
+from ippo_ctrl.training.envs.policy_env import env_settings, make_env
 
 #: The paper's 20 thresholds [mm]: 5, 10, ..., 100.
 THRESHOLDS_MM = tuple(float(t) for t in np.linspace(5.0, 100.0, 20))
@@ -63,6 +65,9 @@ class EvalConfig:
             training seed). Another range than the default validates, e.g. to choose among a run's snapshots.
         env_id: Gymnasium id; default: the one the policy was trained on.
         env_kwargs: Overrides of the policy's env settings (e.g. ``{"mode": "physics"}``).
+        allow_mismatch: Run a policy in an env whose robot, TCP, observation or actions differ from the
+            policy's own (:func:`~ippo_ctrl.training.envs.policy_env.check_env`) with a warning, instead
+            of raising.
     """
 
     episodes: int = PROTOCOL_EPISODES
@@ -70,6 +75,7 @@ class EvalConfig:
     seed: int = EVAL_SEED_BASE
     env_id: str | None = None
     env_kwargs: dict[str, Any] = field(default_factory=dict)
+    allow_mismatch: bool = False
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -84,28 +90,13 @@ class EvalConfig:
 
 
 def eval_env_kwargs(policy: Evaluable, config: EvalConfig) -> dict[str, Any]:
-    """The env settings the protocol runs with: the policy's, with the reaching envs' training-only settings
-    (perturbed starts, replayed scenes: :data:`ippo_ctrl.training.envs.reach.TRAINING_ONLY`) off, then ``config``'s."""
-    kwargs = dict(policy.env_kwargs)
-    if (config.env_id or policy.env_id).startswith("ippo_ctrl/"):
-        from ippo_ctrl.training.envs.reach import TRAINING_ONLY
-
-        kwargs.update({key: value for key, value in TRAINING_ONLY.items() if key in kwargs})
-    return {**kwargs, **config.env_kwargs}
+    """The env settings the protocol runs with (:func:`ippo_ctrl.training.envs.policy_env.env_settings`)."""
+    return env_settings(policy, config.env_id, config.env_kwargs)
 
 
 def run_episodes(policy: Evaluable, config: EvalConfig) -> list[dict[str, Any]]:
     """Roll the deterministic policy out; per episode the error trace [m] and the step of the first collision."""
-    import gymnasium as gym
-
-    import ippo_ctrl  # noqa: F401  (registers the env ids)
-
-    env_id = config.env_id or policy.env_id
-    env = gym.make(env_id, **eval_env_kwargs(policy, config))
-    if env.observation_space.shape != (policy.observation_size,):
-        raise ConfigurationError(
-            f"policy expects {policy.observation_size} observation values; {env_id} gives {env.observation_space.shape}"
-        )
+    env = make_env(policy, config.env_id, config.allow_mismatch, **config.env_kwargs)
     episodes = []
     try:
         for k in range(config.episodes):
@@ -253,10 +244,11 @@ def rank_snapshots(
             f"validation seeds {seeds.start}-{seeds.stop - 1} overlap the protocol's "
             f"{protocol.start}-{protocol.stop - 1}: choose on other seeds (e.g. from {VALIDATION_SEED_BASE})"
         )
-    folders = sorted((run / "snapshots").glob("*/config.json")) + sorted(run.glob("policy/config.json"))
+    candidates = [*sorted((run / "snapshots").glob("*")), run / "policy"]
+    folders = [path for path in candidates if policy_folder.is_policy_folder(path)]
     if not folders:
         raise ConfigurationError(f"no snapshots in {run} (expected {run}/snapshots/<steps>/config.json)")
-    snapshots = [(f.parent, json.loads(f.read_text())) for f in folders]
+    snapshots = [(path, policy_folder.read_meta(path)) for path in folders]
     snapshots = [(folder, meta) for folder, meta in snapshots if int(meta.get("steps", 0)) >= min_steps]
     if not snapshots:
         raise ConfigurationError(f"no snapshot in {run} was trained for >= {min_steps} steps")

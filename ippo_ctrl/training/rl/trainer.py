@@ -186,6 +186,19 @@ class Trainer:
 
     # -- checkpoints ----------------------------------------------------------------------------------------
 
+    def _export(self, folder: Path) -> None:
+        """Write the deployable policy of this moment to ``folder`` (:func:`export_policy`)."""
+        export_policy(
+            folder,
+            self.config,
+            self.actor,
+            self.obs_norm,
+            self.action_low,
+            self.action_high,
+            self.global_step,
+            self.clearance_layer,
+        )
+
     def _save_checkpoint(self) -> None:
         state = {
             "config": self.config.to_dict(),
@@ -358,7 +371,7 @@ class Trainer:
                 boundary = self.global_step // cfg.checkpoint_every
                 if boundary > self.checkpoint_index or self.global_step >= cfg.total_steps:
                     self.checkpoint_index = max(boundary, self.checkpoint_index)
-                    export_policy(self, self.out_dir / SNAPSHOTS / f"{self.global_step:010d}")
+                    self._export(self.out_dir / SNAPSHOTS / f"{self.global_step:010d}")
                     self._save_checkpoint()
                     if self.global_step < cfg.total_steps:
                         obs, _ = self.envs.reset(seed=_reset_seeds(cfg.seed, self.checkpoint_index, N))
@@ -371,7 +384,7 @@ class Trainer:
 
         wall = self.wall_time_before_s + (time.perf_counter() - self._start)
         self._write_csv(metrics_path)
-        export_policy(self, self.out_dir / "policy")
+        self._export(self.out_dir / "policy")
         last = self._recent()
         return TrainResult(
             steps=self.global_step,

@@ -1,0 +1,95 @@
+"""The :class:`~ippo_ctrl.control.controller.Controller`'s configuration (:class:`ControllerConfig`)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from ippo_ctrl.exceptions import ConfigurationError
+from ippo_ctrl.safety import SafetyConfig
+
+#: The controller's modes.
+MODES = ("policy", "hybrid")
+
+
+def _check_number(value: object, name: str, low: float = 0.0, high: float = math.inf, open_low: bool = True) -> None:
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    ok = ok and (value > low if open_low else value >= low) and value <= high
+    if not ok:
+        bound = f"in ({low}, {high}]" if open_low else f"in [{low}, {high}]"
+        raise ConfigurationError(f"ControllerConfig.{name} must be a finite number {bound}. Got: {value!r}")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Configuration of :class:`Controller`.
+
+    Attributes:
+        control_rate_hz: Control rate [Hz]; 500 (the UR e-Series servo rate). ``safety.dt_s`` must match.
+        policy_rate_hz: Policy rate [Hz]; ``None`` takes the rate the policy was trained at
+            (1 / ``env_kwargs["dt_s"]``, 20 Hz by default). ``control_rate_hz / policy_rate_hz`` must be whole.
+        mode: ``"policy"`` (the paper's setting) or ``"hybrid"`` (differential IK near the target).
+        velocity_scale, acceleration_scale, jerk_scale: Fractions (0, 1] of the robot's limits to enforce.
+        safety: Clearances [m], influence distance [m], margins and QP solver (:class:`SafetyConfig`).
+        tracking_tolerance_rad: Largest gap between the measured position and the last command [rad].
+        hybrid_radius_m: The task term takes over within this TCP distance to the target [m] and keeps the lead
+            until the TCP is ``HYBRID_EXIT_FACTOR`` times as far (hysteresis: no chattering at the boundary
+            where the policy and the task term disagree).
+        task_gain_per_s: Desired TCP velocity ``v = k (p_t - p_e)`` [1/s] of the task term.
+        task_speed_m_s: Cap on that velocity [m/s]; 0.25, the default tool speed of UR's ``movel``: fast
+            enough that a reach which slides along an obstacle ends within the closed loop's 10 s.
+        task_damping: Damping ``lambda`` of the task term's least squares [m] (robust near singularities).
+        task_weight: Weight [(s/m)^2] of the task in the safety filter's objective when the task's own joint
+            velocity is blocked (against 1 [(s/rad)^2] on the distance to that velocity): high, so that the
+            filter trades the task's least-squares joint motion for any safe one that still moves the TCP
+            toward the target; 0: the plain projection of the task's joint velocity.
+        stall_s: Hybrid mode: when the TCP has not come ``stall_progress_m`` closer to the target for this
+            long [s], the policy has stalled (typically held by the safety filter in front of an obstacle)
+            and the task term leads for the rest of the reach, wherever the TCP is; ``None``: never.
+        stall_progress_m: The progress [m] that counts as not stalled.
+        far_distance_m: The ``d_obs`` value given to the policy for obstacle slots left empty [m] (with the
+            ``"geometry"`` obstacle features, such a slot's obstacle sits this far above the TCP and the arm);
+            ``None`` takes the policy's (``spec.observation.far_distance_m``: 1.0 for the shipped policies).
+    """
+
+    control_rate_hz: float = 500.0
+    policy_rate_hz: float | None = None
+    mode: str = "policy"
+    velocity_scale: float = 1.0
+    acceleration_scale: float = 1.0
+    jerk_scale: float = 1.0
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    tracking_tolerance_rad: float = 0.05
+    hybrid_radius_m: float = 0.05
+    task_gain_per_s: float = 5.0
+    task_speed_m_s: float = 0.25
+    task_damping: float = 0.02
+    task_weight: float = 100.0
+    stall_s: float | None = 1.0
+    stall_progress_m: float = 0.005
+    far_distance_m: float | None = None
+
+    def __post_init__(self) -> None:
+        _check_number(self.control_rate_hz, "control_rate_hz")
+        if self.policy_rate_hz is not None:
+            _check_number(self.policy_rate_hz, "policy_rate_hz", high=self.control_rate_hz)
+        if self.mode not in MODES:
+            raise ConfigurationError(f"ControllerConfig.mode must be one of {', '.join(MODES)}. Got: {self.mode!r}")
+        for name in ("velocity_scale", "acceleration_scale", "jerk_scale"):
+            _check_number(getattr(self, name), name, high=1.0)
+        for name in ("tracking_tolerance_rad", "hybrid_radius_m", "task_gain_per_s", "task_speed_m_s"):
+            _check_number(getattr(self, name), name)
+        _check_number(self.task_damping, "task_damping")
+        _check_number(self.task_weight, "task_weight", open_low=False)
+        if self.stall_s is not None:
+            _check_number(self.stall_s, "stall_s")
+        _check_number(self.stall_progress_m, "stall_progress_m")
+        if self.far_distance_m is not None:
+            _check_number(self.far_distance_m, "far_distance_m")
+        if not isinstance(self.safety, SafetyConfig):
+            raise ConfigurationError(f"ControllerConfig.safety must be a SafetyConfig. Got: {self.safety!r}")
+        if abs(self.safety.dt_s * self.control_rate_hz - 1.0) > 1e-9:
+            raise ConfigurationError(
+                f"ControllerConfig.safety.dt_s must be 1 / control_rate_hz = {1 / self.control_rate_hz} s. "
+                f"Got: {self.safety.dt_s}"
+            )
