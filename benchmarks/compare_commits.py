@@ -37,7 +37,10 @@ try:
     from ippo_ctrl.scene.sampling import START_Q
 except ImportError:
     from ippo_ctrl.scene import START_Q
-from ippo_ctrl import Policy
+try:
+    from ippo_ctrl import Policy
+except ImportError:
+    from ippo_ctrl.rl.policy import Policy
 
 cycles = int(sys.argv[1])
 out = {}

@@ -156,6 +156,12 @@ class ObservationSpec:
         if n == 0:
             return obs
         start = self._slot_table["d_obs"][0]
+        if n_present == n:  # the common case, in a few Python steps: the slots reordered nearest first
+            d_list = obs[start : start + n].tolist()
+            nearest_first = sorted(range(n), key=d_list.__getitem__)  # stable, as argsort's "stable"
+            if nearest_first == list(range(n)):
+                return obs
+            return obs[self._permutation(tuple(nearest_first))]
         d_obs = obs[start : start + n_present]
         order = np.argsort(d_obs, kind="stable")[:n]
         k = order.shape[0]
@@ -167,6 +173,17 @@ class ObservationSpec:
         extra = np.tile(padding[1:], (n, 1))
         extra[:k] = obs[start + n_present :].reshape(n_present, padding.shape[0] - 1)[order]
         return np.concatenate([obs[:start], d, extra.ravel()])
+
+    def _permutation(self, order: tuple[int, ...]) -> np.ndarray:
+        """The indices that lay a full observation's obstacle values out in ``order`` (one per ordering, kept)."""
+        cache = self.__dict__.setdefault("_permutations", {})
+        if order not in cache:
+            start, n = self._slot_table["d_obs"][0], self.n_obstacles
+            width = self._padding.shape[0] - 1
+            index = [*range(start), *(start + k for k in order)]
+            index += [start + n + k * width + j for k in order for j in range(width)]
+            cache[order] = np.array(index)
+        return cache[order]
 
     def tcp_error_m(self, obs: np.ndarray, robot: RobotModel) -> float:
         """Distance [m] between ``obs``'s TCP position and ``robot``'s TCP at ``obs``'s joint positions (0 when
