@@ -31,6 +31,7 @@ from ippo_ctrl.safety.constraints import (
     table,
     velocity,
 )
+from ippo_ctrl.safety.constraints.pairs import rows as pair_kernel
 from ippo_ctrl.safety.filter import intersect, joint_bounds
 from ippo_ctrl.scene.sampling import START_Q
 from ippo_ctrl.scene.shapes import Sphere
@@ -293,10 +294,11 @@ def pair_rows(
     velocity = np.zeros((max(int(near.obstacle.max(initial=-1)) + 1, 1), 3))
     if obstacle_velocity is not None:
         velocity = obstacle_velocity
-    module.rows(
+    pair_kernel(
         start, stop, near.distance, near.normal, near.point_robot, near.point_other, near.frame, near.other_frame,
         near.obstacle, velocity, clearance_m, robot.data.J, robot.frame_support, qd, params.joint_accel,
         params.decel_fraction, params.reaction_s, params.damper_time_s, params.lead_s, params.dt_s, G, h,
+        module.OTHER_ON_ARM, module.OTHER_MOVES,
     )  # fmt: skip
     return Constraint(G[per * start : per * stop], h[per * start : per * stop])
 
@@ -385,10 +387,10 @@ def test_pair_kernels_write_only_the_rows_of_their_kind() -> None:
     for module in PAIR_CONSTRAINTS:
         before = np.isnan(h).copy()
         start, stop = near.bounds.get(module.LABEL, (0, 0))
-        module.rows(
+        pair_kernel(
             start, stop, near.distance, near.normal, near.point_robot, near.point_other, near.frame,
             near.other_frame, near.obstacle, cm.obstacle_velocities, 0.02, robot.data.J, robot.frame_support,
-            np.zeros(6), *lead[1:], lead.dt_s, G, h,
+            np.zeros(6), *lead[1:], lead.dt_s, G, h, module.OTHER_ON_ARM, module.OTHER_MOVES,
         )  # fmt: skip
         written = before & ~np.isnan(h)
         np.testing.assert_array_equal(np.flatnonzero(written), np.arange(2 * start, 2 * stop))

@@ -38,6 +38,7 @@ from ippo_ctrl.safety.constraints import (
     velocity,
 )
 from ippo_ctrl.safety.constraints.pairs import CLEARANCE_BUFFER_M, DamperParams
+from ippo_ctrl.safety.constraints.pairs import rows as pair_rows
 from ippo_ctrl.safety.qp import (
     FEASIBILITY_TOL,
     QP,
@@ -350,7 +351,9 @@ class SafetyFilter:
         }
         #: Per pair constraint: its label, kernel, and the distance its rows keep (CLEARANCE_BUFFER_M beyond the
         #: clearance) [m].
-        self._pair_rows = tuple((c.LABEL, c.rows, self._need[c.LABEL] + CLEARANCE_BUFFER_M) for c in PAIR_CONSTRAINTS)
+        self._pair_rows = tuple(
+            (c.LABEL, c.OTHER_ON_ARM, c.OTHER_MOVES, self._need[c.LABEL] + CLEARANCE_BUFFER_M) for c in PAIR_CONSTRAINTS
+        )
         self._largest_need = max(self._need.values())
         self._P = (1.0 + 1e-6) * np.eye(robot.nq)  # build_qp's cost for weight_ref = 1
         self._layouts: dict[tuple[tuple[str, tuple[int, int]], ...], _RowLayout] = {}  # see _row_layout
@@ -386,13 +389,14 @@ class SafetyFilter:
             G, h = np.empty((m, nq)), np.empty(m)
             p, qd = self._params[relaxed], state.qd
             jac, support, velocity = self.robot.data.J, self.robot.frame_support, self.collision.obstacle_velocities
-            for label, rows, clearance in self._pair_rows:
+            for label, on_arm, moves, clearance in self._pair_rows:
                 span = pairs.bounds.get(label)
                 if span is not None:
-                    rows(
+                    pair_rows(
                         span[0], span[1], pairs.distance, pairs.normal, pairs.point_robot, pairs.point_other,
                         pairs.frame, pairs.other_frame, pairs.obstacle, velocity, clearance, jac, support, qd,
                         p.joint_accel, p.decel_fraction, p.reaction_s, p.damper_time_s, p.lead_s, p.dt_s, G, h,
+                        on_arm, moves,
                     )  # fmt: skip
             labels, row_group, lead, spans = self._row_layout(pairs.bounds)
             intrusion = self._intrusion(pairs, nearest)

@@ -23,9 +23,11 @@ A pair whose normal is unusable (non-finite, or zero, with no usable witness-poi
 of guessing a direction.
 
 **Interface.** A pair constraint is a module with ``LABEL`` (the pair kind it takes, one of
-:data:`~ippo_ctrl.robot.collision.KINDS`) and a kernel ``rows`` that builds each pair's closing rate ``g`` and
-``n^T v_b`` (:func:`unit_normal`, :func:`add_closing_rate`) and hands them to :func:`damper_rows`. Every
-``rows`` takes the same arguments, in this order:
+:data:`~ippo_ctrl.robot.collision.KINDS`) and two flags that say how its pairs close: ``OTHER_ON_ARM`` (the
+other witness point moves with the arm: ``J_b`` is its Jacobian) and ``OTHER_MOVES`` (the other shape has its
+own velocity ``v_b``). Its rows are :func:`rows` with those flags: each pair's closing rate ``g`` and
+``n^T v_b`` (:func:`unit_normal`, :func:`add_closing_rate`) handed to :func:`damper_rows`. :func:`rows` takes,
+in this order:
 
 * ``start, stop`` (int): the pairs of its kind in the :class:`~ippo_ctrl.robot.collision.NearSet`;
 * ``distance, normal, point_robot, point_other, frame, other_frame, obstacle``: the NearSet's arrays [m];
@@ -36,7 +38,8 @@ of guessing a direction.
 * ``qd``: the last command's joint velocity [rad/s];
 * ``a_max, decel_fraction, reaction_s, damper_time_s, lead_s, dt_s``: the :class:`DamperParams`, flat;
 * ``G, h``: one array for every kind's rows, (m, nv) and (m,), written in place: pair ``i`` owns rows
-  ``r i .. r i + r - 1`` (``r = DamperParams.rows_per_pair``).
+  ``r i .. r i + r - 1`` (``r = DamperParams.rows_per_pair``);
+* ``other_on_arm, other_moves``: the constraint's flags.
 """
 
 from __future__ import annotations
@@ -174,3 +177,54 @@ def degenerate_rows(G: np.ndarray, h: np.ndarray, row: int, count: int) -> None:
     for r in range(row, row + count):
         G[r, :] = 0.0
         h[r] = -1.0
+
+
+@kernel
+def rows(
+    start: int,
+    stop: int,
+    distance: np.ndarray,
+    normal: np.ndarray,
+    point_robot: np.ndarray,
+    point_other: np.ndarray,
+    frame: np.ndarray,
+    other_frame: np.ndarray,
+    obstacle: np.ndarray,
+    obstacle_velocity: np.ndarray,
+    clearance: float,
+    jac: np.ndarray,
+    frame_support: np.ndarray,
+    qd: np.ndarray,
+    a_max: np.ndarray,
+    decel_fraction: float,
+    reaction_s: float,
+    damper_time_s: float,
+    lead_s: float,
+    dt_s: float,
+    G: np.ndarray,
+    h: np.ndarray,
+    other_on_arm: bool,
+    other_moves: bool,
+) -> None:
+    """The rows of the pairs ``start..stop-1`` of one kind into ``G, h`` (the arguments are listed in the module
+    docstring): ``other_on_arm`` subtracts the other witness point's rate (both shapes are the arm's),
+    ``other_moves`` adds the other shape's own velocity (``n^T v_b``, an obstacle's)."""
+    per = 2 if lead_s > 0 else 1
+    n = np.empty(3)
+    g = np.empty(jac.shape[1])
+    for i in range(start, stop):
+        if not unit_normal(normal[i], point_robot[i], point_other[i], distance[i], n):
+            degenerate_rows(G, h, per * i, per)
+            continue
+        g[:] = 0.0
+        add_closing_rate(g, 1.0, n, point_robot[i], jac, frame_support[frame[i]])
+        if other_on_arm:
+            add_closing_rate(g, -1.0, n, point_other[i], jac, frame_support[other_frame[i]])
+        shift = 0.0
+        if other_moves:
+            v = obstacle_velocity[obstacle[i]]
+            shift = n[0] * v[0] + n[1] * v[1] + n[2] * v[2]
+        damper_rows(
+            G, h, per * i, g, distance[i], clearance, shift, qd, a_max, decel_fraction, reaction_s, damper_time_s,
+            lead_s, dt_s,
+        )  # fmt: skip
