@@ -342,6 +342,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: The extra each command needs beyond the core install.
+EXTRA_OF = {"train": "train", "eval": "train", "select": "train", "demo": "sim", "sweep": "sweep"}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     words = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(words)
@@ -350,6 +354,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args))
     except IppoCtrlError as exc:
         print(f"ippo-ctrl {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:  # a command of an upper layer on an install without its extra
+        extra = EXTRA_OF.get(args.command, "all")
+        print(
+            f"ippo-ctrl {args.command}: error: {exc.name} is not installed; this command needs the {extra!r} extra: "
+            f"pip install 'ippo-ctrl[{extra}]'",
+            file=sys.stderr,
+        )
         return 2
 
 

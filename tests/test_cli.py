@@ -138,3 +138,19 @@ def test_version(capsys: pytest.CaptureFixture[str]) -> None:
     assert capsys.readouterr().out.strip() == f"ippo-ctrl {ippo_ctrl.__version__}"
     result = subprocess.run([sys.executable, "-m", "ippo_ctrl", "--version"], capture_output=True, text=True)
     assert result.returncode == 0 and result.stdout.strip() == f"ippo-ctrl {ippo_ctrl.__version__}"
+
+
+def test_a_command_without_its_extra_names_the_extra(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from ippo_ctrl import cli
+
+    def missing(args: object) -> int:
+        raise ModuleNotFoundError("No module named 'pybullet'", name="pybullet")
+
+    parser = cli.build_parser()
+    monkeypatch.setattr(cli, "build_parser", lambda: parser)
+    parser._subparsers._group_actions[0].choices["demo"].set_defaults(func=missing)  # type: ignore[union-attr]
+    assert cli.main(["demo"]) == 2
+    err = capsys.readouterr().err
+    assert "pybullet is not installed" in err and "pip install 'ippo-ctrl[sim]'" in err

@@ -311,3 +311,12 @@ def test_stack_row_layout_follows_its_rows_as_the_pairs_change() -> None:
         np.testing.assert_allclose(st.G[st.lead], (1 + f.reaction_s / f.config.dt_s) * st.G[~st.lead], rtol=1e-12)
         seen.add(tuple((label, c.h.shape[0]) for label, c in st.rows))
     assert len(seen) >= 3  # the layout changed along the way
+
+
+def test_a_solver_that_is_not_installed_is_refused_at_construction(monkeypatch: pytest.MonkeyPatch) -> None:
+    import qpsolvers
+
+    monkeypatch.setattr(qpsolvers, "available_solvers", ["daqp"])
+    with pytest.raises(ConfigurationError, match=r"'osqp' is not installed.*ippo-ctrl\[solvers\]"):
+        SafetyConfig(solver="osqp")
+    assert SafetyConfig(solver="daqp").solver == "daqp"  # the default never needs qpsolvers' backends

@@ -21,6 +21,7 @@ from itertools import compress
 from typing import NamedTuple
 
 import numpy as np
+import qpsolvers
 
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.robot.collision import KINDS, CollisionModel, NearSet
@@ -119,6 +120,12 @@ class SafetyConfig:
             )
         if self.solver not in SOLVERS:
             raise ConfigurationError(f"SafetyConfig.solver must be one of {', '.join(SOLVERS)}. Got: {self.solver!r}")
+        if self.solver != "daqp" and self.solver not in qpsolvers.available_solvers:
+            raise ConfigurationError(
+                f"SafetyConfig.solver {self.solver!r} is not installed (qpsolvers finds: "
+                f"{', '.join(qpsolvers.available_solvers) or 'none'}); "
+                "install the extra: pip install 'ippo-ctrl[solvers]'"
+            )
 
 
 class FilterResult(NamedTuple):
