@@ -100,15 +100,8 @@ class Controller:
         if robot is None:
             robot = RobotModel.from_name(spec.robot)
         # A shipped robot's URDF is named after it (RobotModel.from_name).
-        differences = [
-            f"{label} {theirs!r} (the policy's: {mine!r})"
-            for label, theirs, mine in (
-                ("robot", robot.urdf_path.stem, spec.robot),
-                ("TCP frame", robot.tcp_frame, spec.tcp_frame),
-            )
-            if theirs != mine
-        ]
-        check_match(differences, "the Controller's robot", REMEDY, allow_mismatch)
+        ours = dataclasses.replace(spec, robot=robot.urdf_path.stem, tcp_frame=robot.tcp_frame)
+        check_match(spec.differences(ours), "the Controller's robot", REMEDY, allow_mismatch)
         self.robot = robot
         self.policy = policy
         nq = robot.nq
@@ -152,7 +145,6 @@ class Controller:
         self.features = Features(robot, self.collision if spec.n_obstacles else None, spec.obstacle_features)
         self.safety_filter = SafetyFilter(robot, self.collision, self.limits, config.safety)
         self.smoother = Smoother(self.limits, self.dt_s)
-        self._tcp_id = robot.model.getFrameId(robot.tcp_frame)
         # The final guard's limits with their rounding slack, precomputed for the hot path.
         tol = 1 + GUARD_RTOL
         self._guard_v, self._guard_a = self.limits.velocity * tol, self.limits.acceleration * tol

@@ -174,9 +174,14 @@ class ObservationSpec:
         extra[:k] = obs[start + n_present :].reshape(n_present, padding.shape[0] - 1)[order]
         return np.concatenate([obs[:start], d, extra.ravel()])
 
+    @functools.cached_property
+    def _permutations(self) -> dict[tuple[int, ...], np.ndarray]:
+        """:meth:`_permutation`'s results, per ordering."""
+        return {}
+
     def _permutation(self, order: tuple[int, ...]) -> np.ndarray:
         """The indices that lay a full observation's obstacle values out in ``order`` (one per ordering, kept)."""
-        cache = self.__dict__.setdefault("_permutations", {})
+        cache = self._permutations
         if order not in cache:
             start, n = self._slot_table["d_obs"][0], self.n_obstacles
             width = self._padding.shape[0] - 1
