@@ -45,12 +45,20 @@ measured in one invocation.
     python benchmarks/bench_loop.py --duration 10 --runs 1 --out /tmp/loop.json   # a check
     python benchmarks/bench_loop.py --backend rtde  # the same over the hil RTDE path -> results/loop_rtde.json
     python benchmarks/bench_loop.py --record --gc default   # recording off and on -> results/loop_record.json
+    python benchmarks/bench_loop.py --view --gc default --runs 1   # view + recording off and on -> loop_view.json
 
 ``--record`` measures the cost of telemetry: every setting runs twice, without and with
 ``ControlLoop(..., record=...)`` (a temporary MCAP file), alternately; ``record_cost`` gives, per GC setting,
 the difference of the medians (with minus without) in missed deadlines [percentage points of cycles], failed
 periods and lateness p99, against the issue's limits (at most 0.1 percentage points, 0.5 ms), and each recorded
 run says how many cycles its recorder queued and dropped and how large its file grew.
+
+``--view`` measures the cost of the live view with recording: every setting runs twice, without and with
+``ControlLoop(..., view=LiveView(...), record=...)`` and a headless system Chromium page open on the view for the
+whole run (:class:`ippo_ctrl.view.headless.HeadlessPage`: selenium, Debian's chromium and chromium-driver, the
+browser at ``nice`` 19 without ``CAP_SYS_NICE``), alternately; ``view_cost`` gives the same differences against
+the same limits (results/loop_view.json), and each viewed run says how many frames the view sent and drew and
+whether the page stayed connected.
 """
 
 from __future__ import annotations
@@ -232,6 +240,14 @@ def measure(args: argparse.Namespace, gc_mode: str) -> dict[str, Any]:
         from ippo_ctrl.view.record import Recorder
 
         record = Recorder(args.record_to, close_on_end=True)
+    view = page = None
+    if args.with_view:
+        from ippo_ctrl.view.headless import HeadlessPage
+        from ippo_ctrl.view.live import LiveView
+
+        view = LiveView(port=free_port())
+        page = HeadlessPage(view.url, size=(1024, 720))
+        page.wait_for_text("Connected", timeout_s=120.0)
     gc_was_enabled = gc.isenabled()
     if gc_mode == "freeze":
         gc.collect()
@@ -242,7 +258,7 @@ def measure(args: argparse.Namespace, gc_mode: str) -> dict[str, Any]:
     gc_before = [s["collections"] for s in gc.get_stats()]
     try:
         with rtde_backend(sim_info) if rtde else MockBackend(START_Q, MOCK) as backend:
-            loop = ControlLoop(controller, backend, rate_hz=500, config=config, clock=clock, record=record)
+            loop = ControlLoop(controller, backend, rate_hz=500, config=config, clock=clock, record=record, view=view)
             result = loop.run(duration_s=args.duration, until=retarget)
             series = loop.series()
     finally:
@@ -250,6 +266,21 @@ def measure(args: argparse.Namespace, gc_mode: str) -> dict[str, Any]:
             gc.enable()
         if gc_mode == "freeze":
             gc.unfreeze()
+    viewed: dict[str, Any] = {}
+    if view is not None and page is not None:
+        state = view.query()
+        viewed = {
+            "view": {
+                "cycles_published": view.published,
+                "frames_sent": view.sent,
+                "frames_drawn": state["frames"],
+                "draw_errors": state["errors"],
+                "browser_clients_at_end": state["clients"],
+                "page_connected_at_end": "Connected" in page.text(),
+            }
+        }
+        page.close()
+        view.close()
     gc_collections = [a - b for a, b in zip((s["collections"] for s in gc.get_stats()), gc_before, strict=True)]
 
     stats = result.stats
@@ -299,7 +330,9 @@ def measure(args: argparse.Namespace, gc_mode: str) -> dict[str, Any]:
     return {
         "gc": gc_mode,
         "recording": args.record_to is not None,
+        "viewing": args.with_view,
         **recorded,
+        **viewed,
         "started": started,
         "load_average_1_5_15": load_before,
         "load_average_1_5_15_after": load_average(),
@@ -350,14 +383,14 @@ def medians(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def record_cost(median: dict[str, dict[str, Any]]) -> dict[str, Any]:
-    """Per GC setting, the medians with recording minus those without, and whether they are within
-    :data:`RECORD_LIMITS`."""
+def record_cost(median: dict[str, dict[str, Any]], suffix: str = "+record") -> dict[str, Any]:
+    """Per GC setting, the medians with recording (``suffix``: :data:`RECORDING`, or :data:`VIEWING` for the view
+    with recording) minus those without, and whether they are within :data:`RECORD_LIMITS`."""
     out: dict[str, Any] = {}
     for setting, on in median.items():
-        if not setting.endswith(RECORDING):
+        if not setting.endswith(suffix):
             continue
-        gc_mode = setting.removesuffix(RECORDING)
+        gc_mode = setting.removesuffix(suffix)
         off = median[gc_mode]
         delta = {
             key: None if on[key] is None or off[key] is None else round(on[key] - off[key], 4)
@@ -374,15 +407,25 @@ def record_cost(median: dict[str, dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-#: The suffix of a setting measured with recording on (``--record``).
+#: The suffix of a setting measured with recording on (``--record``), and with the view and recording (``--view``).
 RECORDING = "+record"
+VIEWING = "+view+record"
+
+
+def free_port() -> int:
+    """A TCP port free on the loopback interface now (for the live view's server)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
 
 
 def run_in_child(args: argparse.Namespace, setting: str, row_path: Path) -> dict[str, Any]:
     """One run in a fresh Python process (``--one-run``), as a user's program starts; its JSON row. ``setting``
     is a GC setting, with :data:`RECORDING` appended for a recorded run."""
-    gc_mode = setting.removesuffix(RECORDING)
+    gc_mode = setting.removesuffix(VIEWING).removesuffix(RECORDING)
     record = ("--record-to", str(row_path.with_suffix(".mcap"))) if setting.endswith(RECORDING) else ()
+    if setting.endswith(VIEWING):
+        record = (*record, "--with-view")
     command = [
         sys.executable,
         str(Path(__file__).resolve()),
@@ -411,6 +454,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--record", action="store_true", help="each setting without and with recording (MCAP)")
     parser.add_argument("--one-run", type=Path, default=None, help=argparse.SUPPRESS)  # a child: one run -> this file
     parser.add_argument("--record-to", type=Path, default=None, help=argparse.SUPPRESS)  # a child: record to this
+    parser.add_argument(
+        "--view", action="store_true", help="each setting without and with the live view (a headless page) + recording"
+    )
+    parser.add_argument("--with-view", action="store_true", help=argparse.SUPPRESS)  # a child: view and page
     args = parser.parse_args(argv)
 
     if args.one_run is not None:
@@ -422,14 +469,18 @@ def main(argv: list[str] | None = None) -> int:
     if not (args.runs >= 1 and args.runs % 2 == 1):
         parser.error(f"--runs must be odd and >= 1 (the median is one of the runs). Got: {args.runs}")
     name = "loop_rtde" if args.backend == "rtde" else "loop"
-    out = args.out if args.out is not None else RESULTS / f"{name}{'_record' if args.record else ''}.json"
+    if args.record and args.view:
+        parser.error("--record and --view measure apart: choose one")
+    mode = "_record" if args.record else "_view" if args.view else ""
+    out = args.out if args.out is not None else RESULTS / f"{name}{mode}.json"
 
     started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     before = machine(cpu_model=True)
     code = code_state()
     settings = GC_SETTINGS[args.gc]
-    if args.record:  # each GC setting without and with recording, alternately
-        settings = tuple(s for gc_mode in settings for s in (gc_mode, gc_mode + RECORDING))
+    if args.record or args.view:  # each GC setting without and with recording (and the view), alternately
+        suffix = RECORDING if args.record else VIEWING
+        settings = tuple(s for gc_mode in settings for s in (gc_mode, gc_mode + suffix))
     runs: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(args.runs):
@@ -466,11 +517,12 @@ def main(argv: list[str] | None = None) -> int:
         "median": median,
         "meets_targets": {gc_mode: meets_targets(m) for gc_mode, m in median.items()},
         **({"record_limits": RECORD_LIMITS, "record_cost": record_cost(median)} if args.record else {}),
+        **({"view_limits": RECORD_LIMITS, "view_cost": record_cost(median, VIEWING)} if args.view else {}),
         "runs": [{key: value for key, value in r.items() if key != "config"} for r in runs],  # config: above
     }
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=1) + "\n")
-    shown = ("median", "meets_targets", "record_cost")
+    shown = ("median", "meets_targets", "record_cost", "view_cost")
     print(json.dumps({key: report[key] for key in shown if key in report}, indent=1))
     print(f"wrote {out}")
     return 0 if all(r["result"]["outcome"] in NORMAL_OUTCOMES for r in runs) else 1

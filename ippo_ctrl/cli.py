@@ -167,6 +167,16 @@ def _positive_float(text: str) -> float:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from ippo_ctrl import demo
 
+    view = _view(args)
+    try:
+        _run_demo(demo, args, view)
+    finally:
+        if view is not None:
+            view.close()
+    return 0
+
+
+def _run_demo(demo: Any, args: argparse.Namespace, view: Any) -> None:
     demo.run(
         scenes=args.scenes,
         seed=args.seed,
@@ -178,8 +188,19 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         gif=args.gif,
         progress=not args.no_progress,
         record=args.record,
+        view=view,
     )
-    return 0
+
+
+def _view(args: argparse.Namespace) -> Any:
+    """The live view ``--view`` asks for (its address printed), else ``None``."""
+    if not args.view:
+        return None
+    from ippo_ctrl.view.live import LiveView
+
+    view = LiveView(host=args.view_host, port=args.view_port)
+    print(f"live view: {view.url}", flush=True)
+    return view
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
@@ -192,6 +213,13 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         print(line)
     if args.plot:
         print(f"wrote {replay.plot_record(args.record, args.out / 'demo.png')}")
+    view = _view(args)
+    if view is not None:
+        from ippo_ctrl.view.live import replay_into
+
+        with view:
+            frames = replay_into(view, runs, speed=args.speed)
+            print(f"replayed {frames} frames into the live view")
     return 0
 
 
@@ -264,6 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--record", type=Path, default=None, metavar="FILE.mcap", help="also record every cycle to an MCAP file"
     )
+    _view_arguments(demo, "show it live in the browser (real time; drag the target and the obstacles)")
     demo.set_defaults(func=_cmd_demo)
 
     replay = sub.add_parser(
@@ -276,6 +305,10 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("record", type=Path, help="the .mcap file")
     replay.add_argument("--plot", action="store_true", help="write demo.png from the record")
     replay.add_argument("--out", type=Path, default=Path("runs/replay"), help="output folder (default runs/replay)")
+    _view_arguments(replay, "play the record into the live view at its recorded rate")
+    replay.add_argument(
+        "--speed", type=_positive_float, default=1.0, help="with --view: times the recorded rate (default 1)"
+    )
     replay.set_defaults(func=_cmd_replay)
 
     train = sub.add_parser(
@@ -369,6 +402,14 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--no-progress", action="store_true", help="no progress bar")
     sweep.set_defaults(func=_cmd_sweep)
     return parser
+
+
+def _view_arguments(parser: argparse.ArgumentParser, what: str) -> None:
+    parser.add_argument("--view", action="store_true", help=f"{what} (the view extra); prints the address")
+    parser.add_argument("--view-port", type=int, default=8080, help="the live view's port (default 8080)")
+    parser.add_argument(
+        "--view-host", default="127.0.0.1", help="where the live view listens (default 127.0.0.1; 0.0.0.0: all)"
+    )
 
 
 #: The extra each command needs beyond the core install.

@@ -12,7 +12,9 @@ and from PyBullet, step latency median / p99, contacts, statuses) and a summary 
 (the rows and settings) and ``demo.png`` (TCP paths seen from above and from the side with targets and
 obstacles, TCP error, clearance and joint speeds over time) into ``out``; with ``gif=True`` also ``demo.gif``
 of the last scene, from PyBullet's TinyRenderer (headless, ~25 ms a frame); with ``record`` a telemetry record of
-every scene (:mod:`ippo_ctrl.view.record`), from which ``ippo-ctrl replay --plot`` draws ``demo.png`` again.
+every scene (:mod:`ippo_ctrl.view.record`), from which ``ippo-ctrl replay --plot`` draws ``demo.png`` again; with
+``view`` (a :class:`~ippo_ctrl.view.live.LiveView`, ``ippo-ctrl demo --view``) every scene runs in real time in the
+browser, where the target and the obstacles can be dragged.
 """
 
 from __future__ import annotations
@@ -182,6 +184,7 @@ def run(
     gif: bool = False,
     progress: bool = True,
     record: Path | None = None,
+    view: Any = None,
 ) -> dict[str, Any]:
     """Run the demo (see the module docstring); returns what ``demo.json`` holds."""
     from tqdm import tqdm
@@ -199,7 +202,8 @@ def run(
     with ClosedLoop(controller, ClosedLoopConfig(duration_s=duration_s)) as loop, _recorder(record) as recorder:
         for k, (s, scene, motion) in enumerate(tqdm(jobs, desc=f"demo ({mode})", unit="scene", disable=not progress)):
             frames_every = GIF_EVERY if gif and k == len(jobs) - 1 else 0
-            results.append(loop.run(scene, motion, seed=s, frames_every=frames_every, record=recorder))
+            episode = loop.run(scene, motion, seed=s, frames_every=frames_every, record=recorder, view=view)
+            results.append(episode)
     wall_s = time.perf_counter() - started
 
     for line in _table(results):

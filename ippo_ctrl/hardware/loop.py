@@ -35,7 +35,9 @@ fails (the link is gone: the robot's watchdog must stop it), :attr:`LoopResult.s
 **Observers** (:mod:`ippo_ctrl.hardware.events`) watch a run: the :class:`~ippo_ctrl.hardware.events.EventLog`
 logs its events to the ``ippo_ctrl`` logger; ``record="run.mcap"`` adds a telemetry recorder
 (:class:`ippo_ctrl.view.record.Recorder`, the ``record`` extra), which queues each cycle for a thread of its own
-and closes the file when the run ends, however it ends.
+and closes the file when the run ends, however it ends; ``view=True`` (or a
+:class:`ippo_ctrl.view.live.LiveView`, the ``view`` extra) shows the run in the browser, from a thread of its own,
+and hands what is dragged there to the controller between two cycles, on the loop's thread.
 
 The cycle and the types that report on it (:class:`LoopStats`, :class:`LoopResult`) share this module, a little
 over 600 lines: what the cycle counts and what each count means are read side by side.
@@ -290,8 +292,10 @@ class ControlLoop:
             :class:`~ippo_ctrl.hardware.SimulatedClock` for tests.
         record: An MCAP file to record each run into (rewritten by each run), or a
             :class:`~ippo_ctrl.view.record.Recorder` the caller closes; ``None`` records nothing.
-        observers: More observers of each run (:class:`~ippo_ctrl.hardware.events.LoopObserver`: a live view),
-            called after the event log and before the recorder.
+        observers: More observers of each run (:class:`~ippo_ctrl.hardware.events.LoopObserver`), called after
+            the event log and before the recorder.
+        view: A live view (:class:`~ippo_ctrl.view.live.LiveView`, the ``view`` extra), called last, or
+            ``True`` for one at ``http://127.0.0.1:8080``; the caller closes it (``loop.view.close()``).
 
     The per-cycle times of a run stay in memory for :meth:`series` and the percentiles: 24 bytes a cycle
     (43 MB for an hour at 500 Hz). An ``until`` callback runs inside the period, after the send: its time
@@ -307,6 +311,7 @@ class ControlLoop:
         clock: Clock | None = None,
         record: str | os.PathLike[str] | LoopObserver | None = None,
         observers: Sequence[LoopObserver] = (),
+        view: LoopObserver | bool | None = None,
     ) -> None:
         self.config = config = LoopConfig() if config is None else config
         if not isinstance(config, LoopConfig):
@@ -340,7 +345,15 @@ class ControlLoop:
             from ippo_ctrl.view.record import Recorder  # the record extra
 
             record = Recorder(record, close_on_end=True)
-        self.observers = Observers([EventLog(), *observers, *(() if record is None else (record,))])
+        if view is True:
+            from ippo_ctrl.view.live import LiveView  # the view extra
+
+            view = LiveView()
+        #: The live view (``view=``), ``None`` without one.
+        self.view: LoopObserver | None = view or None
+        # The view comes last: an edit it applies takes effect in the next cycle, which the recorder records.
+        extra = [o for o in (record, self.view) if o is not None]
+        self.observers = Observers([EventLog(), *observers, *extra])
 
     # -- run state --------------------------------------------------------------------------------------------
 

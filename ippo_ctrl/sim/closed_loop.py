@@ -32,7 +32,10 @@ and the status. An episode succeeds at a threshold when the error falls below it
 at or before that cycle (the evaluation protocol's rule, :mod:`ippo_ctrl.training.rl.evaluate`).
 
 With ``record`` (a :class:`~ippo_ctrl.view.record.Recorder`) an episode also goes to an MCAP file, the row above
-included (``/sim``): :mod:`ippo_ctrl.view.replay` rebuilds the :class:`Trace` from it.
+included (``/sim``): :mod:`ippo_ctrl.view.replay` rebuilds the :class:`Trace` from it. With ``view`` (a
+:class:`~ippo_ctrl.view.live.LiveView`) the episode runs in real time (each cycle waits for its time on the wall
+clock) and shows in the browser; a target or an obstacle dragged there reaches the controller and the simulation
+before the next cycle (the trace's error stays measured to the scene's target).
 
 Only :mod:`ippo_ctrl.sim` imports pybullet; this module uses it through :class:`~ippo_ctrl.sim.PyBulletSim`.
 """
@@ -60,6 +63,7 @@ from ippo_ctrl.sim import PyBulletSim, SimConfig
 from ippo_ctrl.sim.episode_record import episode_info, sim_row
 
 if TYPE_CHECKING:
+    from ippo_ctrl.view.live import LiveView
     from ippo_ctrl.view.record import Recorder
 
 #: Success thresholds of the closed-loop reports [mm]: the hybrid mode's 2 mm and the paper's 50 mm.
@@ -503,6 +507,16 @@ class ClosedLoop(SimLoop):
         self._data = robot.model.createData()
         self._tcp_id = robot.model.getFrameId(robot.tcp_frame)
 
+    def _watched(self, view: LiveView, t_s: float, state: RobotState, cmd: JointCommand) -> None:
+        """Show the cycle in ``view``; what was dragged there moves in the simulation too."""
+        ctrl, sim = self.controller, self.sim
+        target = ctrl.target
+        if view.cycle(t_s, state, cmd):
+            sim.set_obstacles(ctrl.collision.obstacles)
+        moved = ctrl.target
+        if moved is not None and (target is None or not np.array_equal(moved, target)):
+            sim.set_target(moved)
+
     def _tcp(self, q: np.ndarray) -> np.ndarray:
         pin.forwardKinematics(self.robot.model, self._data, q)
         return pin.updateFramePlacement(self.robot.model, self._data, self._tcp_id).translation.copy()
@@ -517,6 +531,7 @@ class ClosedLoop(SimLoop):
         frame_size: tuple[int, int] = (320, 240),
         camera: Mapping[str, Any] | None = None,
         record: Recorder | None = None,
+        view: LiveView | None = None,
     ) -> EpisodeResult:
         """One episode on ``scene`` from ``q_start`` [rad]; ``motion`` moves one of its obstacles.
 
@@ -524,7 +539,7 @@ class ClosedLoop(SimLoop):
         taken every ``n`` cycles into ``EpisodeResult.frames``; ``camera`` holds
         :meth:`~ippo_ctrl.sim.PyBulletSim.render`'s view arguments (default: 1.6 m away, yaw 45 deg, pitch -30
         deg, looking at the point halfway from the base to the target, 0.15 m higher). ``record`` writes the
-        episode into a recorder (see the module docs).
+        episode into a recorder, ``view`` shows it live, in real time (see the module docs).
         """
         ctrl, sim, cfg, dt = self.controller, self.sim, self.config, self.dt_s
         if motion is not None and not 0 <= motion.index < len(scene.obstacles):
@@ -546,12 +561,14 @@ class ClosedLoop(SimLoop):
         if record is not None:
             info = episode_info(ctrl, scene, n, cfg.thresholds_mm, seed, motion is not None, start_contact)
             record.begin("episode", info)
+        if view is not None:
+            view.begin(ctrl)
 
         log = TraceRecorder(n, nq, scene.target, n_obs)
         frames: list[np.ndarray] = []
         feedforward, reach = cfg.velocity_feedforward, cfg.clearance_range_m
         look_at = (0.5 * scene.target + np.array([0.0, 0.0, 0.15])).tolist()
-        view = {"target": look_at, "distance": 1.6, "yaw_deg": 45.0, "pitch_deg": -30.0, **(camera or {})}
+        shot = {"target": look_at, "distance": 1.6, "yaw_deg": 45.0, "pitch_deg": -30.0, **(camera or {})}
         wall = time.perf_counter()
         q, qd = sim.joint_states()
         for k in range(n):
@@ -559,6 +576,8 @@ class ClosedLoop(SimLoop):
                 obstacles = motion.obstacles_at(scene.obstacles, k * dt)
                 ctrl.set_obstacles(obstacles)
                 sim.set_obstacles(obstacles)
+            if view is not None:
+                time.sleep(max(0.0, wall + k * dt - time.perf_counter()))  # real time while a view watches
             started = time.perf_counter()
             state = RobotState(q, qd, k * dt)
             cmd = ctrl.step(state)
@@ -573,8 +592,11 @@ class ClosedLoop(SimLoop):
             if record is not None:
                 timing = (math.nan, math.nan, latency, False)
                 record.cycle(k, k * dt, state, cmd, timing, scene.target, obstacles, sim=sim_row(log, k, q, qd))
+            if view is not None:
+                self._watched(view, k * dt, state, cmd)
+                obstacles = ctrl.collision.obstacles  # dragged in the browser: the simulation follows
             if frames_every > 0 and k % frames_every == 0:
-                frames.append(sim.render(*frame_size, **view))
+                frames.append(sim.render(*frame_size, **shot))
         if start_contact:
             log.contact[0] = True
         result = summarize(
@@ -589,4 +611,6 @@ class ClosedLoop(SimLoop):
         )
         if record is not None:
             record.end({"result": result.to_dict()})
+        if view is not None:
+            view.end(f"episode ended (seed {seed}): {'stopped: ' + log.stop_reason if log.stop_reason else 'done'}")
         return dataclasses.replace(result, frames=tuple(frames)) if frames else result
