@@ -62,10 +62,10 @@ def test_the_page_shows_the_scene_and_set_target_reaches_the_controller(tmp_path
         runner.start()
         try:
             with HeadlessPage(view.url, size=(1024, 720), nice=0) as page:  # a test of the view, not of timing
-                page.wait_for_text("Connected", "status", timeout_s=90.0)
+                page.wait_for_text("Connected", "status", timeout_s=180.0)
                 _close_notifications(page)
                 _open_scene_tree(page)
-                text = page.wait_for_text(*SCENE_NODES, "active constraints", "min clearance", timeout_s=60.0)
+                text = page.wait_for_text(*SCENE_NODES, "active constraints", "min clearance", timeout_s=120.0)
                 assert "status" in text
                 assert page.canvas_ready()
                 state = view.query()
@@ -111,9 +111,9 @@ def _toggle_settings(page: HeadlessPage) -> None:
 
 def _open_scene_tree(page: HeadlessPage) -> None:
     """Open viser's settings, which hold the scene tree (the panel shows the GUI otherwise)."""
-    end = time.monotonic() + 30.0
+    end = time.monotonic() + 60.0
     while time.monotonic() < end:
-        if "Scene tree" in page.text():
+        if "Scene tree" in page.wait_for_text("Connected"):
             return
         _toggle_settings(page)
         time.sleep(1.0)

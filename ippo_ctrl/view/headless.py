@@ -88,7 +88,8 @@ class HeadlessPage:
         driver = CHROMEDRIVER if os.path.exists(CHROMEDRIVER) else str(shutil.which("chromedriver"))
         popen: dict[str, Any] = {"preexec_fn": (lambda: _lower_priority(nice))} if nice else {}
         self.driver = webdriver.Chrome(service=Service(driver, popen_kw=popen), options=options)
-        self.driver.set_page_load_timeout(60)
+        self.driver.set_page_load_timeout(180)  # a busy machine renders WebGL in software slowly
+        self.driver.set_script_timeout(60)
         self.driver.get(url)
 
     def text(self) -> str:
@@ -99,8 +100,13 @@ class HeadlessPage:
         """Wait until the page's text holds every one of ``needles``; returns the text (or raises, with it)."""
         end = time.monotonic() + timeout_s
         text = ""
+        from selenium.common.exceptions import TimeoutException
+
         while time.monotonic() < end:
-            text = self.text()
+            try:
+                text = self.text()
+            except TimeoutException:  # the page is busy (loading, rendering): ask again
+                continue
             if all(n in text for n in needles):
                 return text
             time.sleep(0.25)
