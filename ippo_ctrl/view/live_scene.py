@@ -2,7 +2,8 @@
 ippo_ctrl.view.live_scene``, started by :class:`ippo_ctrl.view.live.LiveView`).
 
 It connects back to the view over a :mod:`multiprocessing.connection` socket, lowers its own priority (``nice``
-:data:`NICE`: the control loop's process comes first on a busy CPU), starts viser, and then draws the latest
+:data:`NICE` and Linux's idle scheduling class: the control loop's process comes first on a busy CPU), starts
+viser, and then draws the latest
 :class:`~ippo_ctrl.view.live.ViewFrame` it has received, about ``rate_hz`` times a second. What is dragged in the
 browser goes back as ``("target", xyz)`` and ``("obstacle", index, xyz)``.
 
@@ -370,6 +371,20 @@ class LiveScene:
         }
 
 
+def _idle_class() -> None:
+    """Put every thread of this process into Linux's idle scheduling class (``SCHED_IDLE``: it runs only when
+    nothing else wants the CPU); threads started later inherit it. Elsewhere: nothing."""
+    if not hasattr(os, "sched_setscheduler"):
+        return
+    try:
+        threads = [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        threads = [0]
+    for thread in threads:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(thread, os.SCHED_IDLE, os.sched_param(0))
+
+
 def serve(conn: Connection, args: argparse.Namespace) -> None:
     """Run the scene for the view at the other end of ``conn`` until it says ``close`` or goes away."""
     lock = threading.Lock()
@@ -434,8 +449,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.nice:
         with contextlib.suppress(OSError):
             os.nice(args.nice)
-        with contextlib.suppress(OSError, AttributeError):  # Linux: run only when nothing else wants the CPU
-            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        _idle_class()
     host, port = args.connect.rsplit(":", 1)
     conn = Client((host, int(port)), authkey=bytes.fromhex(args.authkey))
     try:
