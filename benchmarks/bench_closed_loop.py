@@ -11,6 +11,9 @@ three spheres), from the start pose ``START_Q``. Modes (``--modes``):
   "within 20 s" with ``--hybrid-duration 20``).
 * ``policy``: the same with ``mode="policy"`` (the policy's joint targets, smoothed and filtered), ``--duration``
   (default 5 s).
+* ``model``: no policy at all, ``Controller(None, robot, ControllerConfig(mode="model"))`` on the policy's own
+  robot (``ur5e_2f140``): the model-based task term leads the whole reach through the same smoother, filter and
+  guard; ``--hybrid-duration`` long, as hybrid.
 * ``env``: the unfiltered policy in the gym env in physics mode with the policy's env kwargs (what ``ippo-ctrl
   eval --mode physics`` runs: :func:`ippo_ctrl.training.rl.evaluate.run_episodes`), 100 steps of 50 ms.
 
@@ -45,12 +48,13 @@ from tqdm import tqdm
 
 from ippo_ctrl.control import Controller, ControllerConfig
 from ippo_ctrl.policy.policy import Policy
+from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.sim.closed_loop import ClosedLoop, ClosedLoopConfig, EpisodeResult, first_success, scene_for_seed
 from ippo_ctrl.training.rl.evaluate import EVAL_SEED_BASE, EvalConfig, run_episodes
 
 RESULTS = Path(__file__).resolve().parent / "results"
 POLICY = "ur5e_reach_obstacles"
-MODES = ("hybrid", "policy", "env")
+MODES = ("hybrid", "policy", "model", "env")
 TARGETS = {
     "hybrid": "share within 2 mm >= 99 % with zero contacts",
     "policy": "success at 50 mm >= the unfiltered policy's - 2 points, with zero contacts",
@@ -213,9 +217,13 @@ class Report:
 
 
 def run_controller_mode(mode: str, args: argparse.Namespace, report: Report) -> None:
-    duration = args.hybrid_duration if mode == "hybrid" else args.duration
+    duration = args.hybrid_duration if mode in ("hybrid", "model") else args.duration
     budgets = tuple(sorted({args.duration, duration} | {b for b in (10.0, 20.0) if b <= duration}))
-    controller = Controller.from_pretrained(POLICY, config=ControllerConfig(mode=mode))
+    if mode == "model":
+        robot = RobotModel.from_name(Policy.from_pretrained(POLICY).spec.observation.robot)
+        controller = Controller(None, robot, ControllerConfig(mode="model"))
+    else:
+        controller = Controller.from_pretrained(POLICY, config=ControllerConfig(mode=mode))
     config = ClosedLoopConfig(duration_s=duration, thresholds_mm=tuple(args.thresholds))
     results: list[EpisodeResult] = []
     rows: list[dict[str, Any]] = []

@@ -22,12 +22,18 @@ new policy action takes effect, which run its observation, network and clearance
 
 Every QP the filter solved in the adversarial scene is then solved again by each qpsolvers backend
 (``daqp``, ``osqp``, ``proxqp``): time (median, p99), failures, and distance to the default's solution.
-Writes ``benchmarks/results/controller.json``. The load average is recorded, and so is the host's speed on two
+Writes ``benchmarks/results/controller.json``. With ``--robot panda`` it times instead, side by side with the
+UR5e in the same run, the model-only controller (``mode="model"``, no policy) among the three obstacles and
+:class:`~ippo_ctrl.control.Shield` on velocity commands that drive the TCP into one, each robot at its own rate
+(the Panda at 1 kHz), and writes ``benchmarks/results/controller_robots.json``.
+
+The load average is recorded, and so is the host's speed on two
 fixed workloads (``calibration``: a pure-Python loop and one Coal distance pass over every pair of the
 scene): this machine's speed changes by up to 2x from day to day, so compare only numbers measured in one
 run, and numbers from different days only together with their calibration.
 
     python benchmarks/bench_controller.py
+    python benchmarks/bench_controller.py --robot panda
 """
 
 from __future__ import annotations
@@ -43,18 +49,20 @@ from pathlib import Path
 import numpy as np
 
 import ippo_ctrl.safety.filter as filter_module
-from ippo_ctrl.control import Controller, RobotState
+from ippo_ctrl.control import Controller, ControllerConfig, RobotState, Shield
 from ippo_ctrl.control.controller import QUERY_STAGES
 from ippo_ctrl.policy import folder
 from ippo_ctrl.policy.policy import Policy
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import RobotModel
-from ippo_ctrl.safety import SOLVERS, solve_qp
+from ippo_ctrl.safety import SOLVERS, SafetyConfig, solve_qp
 from ippo_ctrl.scene.sampling import START_Q
 from ippo_ctrl.scene.shapes import Sphere
 
 RESULTS = Path(__file__).resolve().parent / "results"
 Q0 = np.array(START_Q)
+#: Each robot's own control rate [Hz] (``--robot``): the UR e-Series servo rate, the Panda's 1 kHz.
+RATES = {"panda": 1000.0}
 #: The shipped policies timed on their own robots, and whether among the three obstacles.
 SHIPPED = (("ur5e_reach_obstacles", True), ("ur5e_reach", False), ("ur5e_reach", True))
 
@@ -90,17 +98,18 @@ def percentiles(values_s: list[float]) -> dict[str, float]:
 
 
 def run(controller: Controller, cycles: int, moving: list[Sphere] | None = None) -> dict[str, object]:
-    """Time ``cycles`` steps from the start pose; ``moving``: spheres that move at their velocities, handed
-    to the controller before every step (set_obstacles is outside the timed call)."""
+    """Time ``cycles`` steps from the robot's start pose at the controller's rate; ``moving``: spheres that move
+    at their velocities, handed to the controller before every step (set_obstacles is outside the timed call)."""
     controller.warm_up()
-    q, qd = Q0.copy(), np.zeros(6)
+    robot, dt = controller.robot, controller.dt_s
+    q, qd = robot.home.copy(), np.zeros(robot.nq)
     step_s, solve_s, statuses, queried, running = [], [], {}, [], []
     clearance = np.inf
     for k in range(cycles):
         if moving is not None:
-            controller.set_obstacles([o.moved_to(o.center + o.velocity * (k * 0.002)) for o in moving])
+            controller.set_obstacles([o.moved_to(o.center + o.velocity * (k * dt)) for o in moving])
         start = time.perf_counter()
-        cmd = controller.step(RobotState(q, qd, k * 0.002))
+        cmd = controller.step(RobotState(q, qd, k * dt))
         step_s.append(time.perf_counter() - start)
         queried.append(cmd.diagnostics.policy_queried)
         running.append(cmd.status in ("ok", "limited"))  # a stopping or stopped cycle skips the policy and the QP
@@ -130,7 +139,7 @@ def run(controller: Controller, cycles: int, moving: list[Sphere] | None = None)
 
 def scene(robot: RobotModel) -> tuple[list[Sphere], np.ndarray]:
     """Three obstacles around the path to the target, at fixed offsets from ``robot``'s TCP at the start [m]."""
-    tcp = robot.tcp_position(Q0)
+    tcp = robot.tcp_position(robot.home)
     obstacles = [
         Sphere(tcp + np.array([0.15, 0.05, 0.0]), 0.04),
         Sphere(tcp + np.array([-0.25, 0.1, 0.1]), 0.03),
@@ -176,12 +185,94 @@ def compare_solvers(problems: list) -> dict[str, dict[str, float]]:
     return table
 
 
+def machine(collision: CollisionModel) -> dict[str, object]:
+    return {
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "load_average_1_5_15": list(os.getloadavg()),
+        "cpus": os.cpu_count(),
+        "calibration": calibration(collision),
+    }
+
+
+class Seeker:
+    """A stream of joint velocities at full speed that drive the TCP straight at ``goal`` (the shield's
+    adversary in ``--robot``'s run)."""
+
+    def __init__(self, robot: RobotModel, goal: np.ndarray) -> None:
+        self.robot, self.goal = robot, goal
+
+    def __call__(self, q: np.ndarray) -> np.ndarray:
+        robot = self.robot
+        jac = robot.frame_jacobian(q, robot.tcp_frame)[:3]
+        qd = np.linalg.pinv(jac) @ (self.goal - robot.tcp_position(q))
+        return qd / max(float(np.max(np.abs(qd) / robot.limits.velocity)), 1e-9)
+
+
+def run_shield(robot: RobotModel, config: ControllerConfig, cycles: int) -> dict[str, object]:
+    """Time ``Shield.step`` for ``cycles`` cycles of :class:`Seeker` commands into the first obstacle."""
+    obstacles, _ = scene(robot)
+    shield = Shield(robot, config)
+    shield.set_obstacles(obstacles)
+    shield.controller.warm_up()
+    seeker, dt = Seeker(robot, obstacles[0].center), 1.0 / config.control_rate_hz
+    q, qd = robot.home.copy(), np.zeros(robot.nq)
+    step_s, statuses, clearance = [], {}, np.inf
+    for k in range(cycles):
+        velocity = seeker(q)  # the caller's work, outside the timed call
+        start = time.perf_counter()
+        out = shield.step(RobotState(q, qd, k * dt), velocity=velocity)
+        step_s.append(time.perf_counter() - start)
+        statuses[out.command.status] = statuses.get(out.command.status, 0) + 1
+        clearance = min(clearance, out.command.diagnostics.min_clearance_m)
+        q, qd = out.command.q, out.command.qd
+    return {"step": percentiles(step_s), "statuses": statuses, "min_clearance_m": float(clearance)}
+
+
+def compare_robots(names: list[str], cycles: int, out: Path) -> None:
+    """``--robot``: the model-only controller (``mode="model"``) and the shield on each robot at its own rate,
+    the UR5e beside it, in one run."""
+    results = {}
+    collision = None
+    for name in names:
+        robot = RobotModel.from_name(name)
+        rate = RATES.get(name, 500.0)
+        config = ControllerConfig(mode="model", control_rate_hz=rate, safety=SafetyConfig(dt_s=1.0 / rate))
+        obstacles, target = scene(robot)
+        c = Controller(None, robot, config)
+        c.set_target(target)
+        c.set_obstacles(obstacles)
+        results[f"{name} model mode at {rate:g} Hz, among the 3 obstacles"] = run(c, cycles)
+        shield_key = f"{name} shield at {rate:g} Hz, velocities driving into an obstacle"
+        results[shield_key] = run_shield(robot, config, cycles)
+        collision = collision or CollisionModel(robot, obstacles)
+    report = {
+        "benchmark": "Controller.step (model mode) and Shield.step on several arms, each at its own rate",
+        "command": f"python benchmarks/bench_controller.py --robot {' '.join(n for n in names if n != 'ur5e')}",
+        "machine": machine(collision),
+        "cycles": cycles,
+        "target": {"panda_step_p99_us": 500},
+        "results": results,
+    }
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2) + "\n")
+    print(json.dumps(report, indent=2))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--cycles", type=int, default=10000)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=RESULTS / "controller.json")
+    parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument(
+        "--robot", nargs="+", default=None, help="time model mode and the shield on these robots (and the UR5e)"
+    )
     args = parser.parse_args()
+    if args.robot:
+        names = ["ur5e", *[n for n in args.robot if n != "ur5e"]]
+        compare_robots(names, args.cycles, args.out or RESULTS / "controller_robots.json")
+        return
+    args.out = args.out or RESULTS / "controller.json"
 
     robot = RobotModel.from_name("ur5e")
     obstacles, target = scene(robot)
@@ -228,13 +319,7 @@ def main() -> None:
     report = {
         "benchmark": "Controller.step latency with 3 obstacles; QP solver comparison",
         "command": "python benchmarks/bench_controller.py",
-        "machine": {
-            "platform": platform.platform(),
-            "python": platform.python_version(),
-            "load_average_1_5_15": list(os.getloadavg()),
-            "cpus": os.cpu_count(),
-            "calibration": calibration(CollisionModel(robot, obstacles)),
-        },
+        "machine": machine(CollisionModel(robot, obstacles)),
         "cycles": args.cycles,
         "target": {"step_median_us": 150, "step_p99_us": 400, "qp_p99_us": 100},
         "default_solver": "daqp",

@@ -13,7 +13,7 @@ no Gymnasium)::
 """
 
 from ippo_ctrl import _gymnasium
-from ippo_ctrl.control import Controller, ControllerConfig, Diagnostics, JointCommand, RobotState
+from ippo_ctrl.control import Controller, ControllerConfig, Diagnostics, JointCommand, RobotState, Shield
 from ippo_ctrl.exceptions import (
     ConfigurationError,
     DataFileError,
@@ -42,6 +42,7 @@ __all__ = [
     "RobotModel",
     "RobotState",
     "SafetyConfig",
+    "Shield",
     "Sphere",
     "UnknownNameError",
     "__version__",

@@ -215,7 +215,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         print(f"wrote {replay.plot_record(args.record, args.out / 'demo.png')}")
     view = _view(args)
     if view is not None:
-        from ippo_ctrl.view.live import replay_into
+        from ippo_ctrl.view.replay import replay_into
 
         with view:
             frames = replay_into(view, runs, speed=args.speed)
@@ -240,7 +240,13 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         data = aggregate(grid)
     else:
         try:
-            data = run_sweep(grid, address=args.address, num_cpus=args.num_cpus, progress=not args.no_progress)
+            data = run_sweep(
+                grid,
+                address=args.address,
+                num_cpus=args.num_cpus,
+                progress=not args.no_progress,
+                retries=args.retries,
+            )
         except KeyboardInterrupt:
             left = len(pending_runs(grid))
             print(f"interrupted: {total - left} of {total} runs finished; run the same command again to resume")
@@ -396,6 +402,9 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("grid", type=Path, help="grid file, e.g. experiments/paper_grid.toml")
     sweep.add_argument("--address", default=None, help="Ray cluster ('auto', 'ray://host:10001'); default: local")
     sweep.add_argument("--num-cpus", dest="num_cpus", type=_positive_int, default=None, help="local CPUs (all)")
+    sweep.add_argument(
+        "--retries", type=int, default=2, help="restarts of a run that raises or dies, from its checkpoint (2)"
+    )
     sweep.add_argument("--plot", action="store_true", help="write the figures and the comparison table")
     sweep.add_argument("--report-only", action="store_true", help="aggregate (and plot) what finished; run nothing")
     sweep.add_argument("--dry-run", action="store_true", help="list the runs still to do and exit")

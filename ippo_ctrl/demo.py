@@ -5,7 +5,7 @@ differential IK finishes the reach; ``"policy"``: the policy alone, still smooth
 2 ms control cycle against a simulated UR5e (:class:`ippo_ctrl.sim.closed_loop.ClosedLoop`) on ``scenes`` seeded
 scenes of the paper's task (a target and three spheres, drawn as the gym env draws them for seeds ``seed``,
 ``seed + 1``, ...) and, unless ``moving=False``, one more scene (the next seed) where a fourth sphere comes at
-the target from the side at ``speed_m_s`` and stops beside it (:func:`ippo_ctrl.sim.closed_loop.approaching_obstacle`).
+the target from the side at ``speed_m_s`` and stops beside it (:func:`ippo_ctrl.scene.motion.approaching_obstacle`).
 
 It prints one row per scene (success within 2 mm / 50 mm, final error, smallest clearance from the controller
 and from PyBullet, step latency median / p99, contacts, statuses) and a summary line; writes ``demo.json``
@@ -30,15 +30,9 @@ from typing import Any
 import numpy as np
 
 from ippo_ctrl.control import Controller, ControllerConfig
+from ippo_ctrl.scene.motion import ObstacleMotion, approaching_obstacle
 from ippo_ctrl.scene.sampling import Scene
-from ippo_ctrl.sim.closed_loop import (
-    ClosedLoop,
-    ClosedLoopConfig,
-    EpisodeResult,
-    ObstacleMotion,
-    approaching_obstacle,
-    scene_for_seed,
-)
+from ippo_ctrl.sim.closed_loop import ClosedLoop, ClosedLoopConfig, EpisodeResult, scene_for_seed
 
 POLICY = "ur5e_reach_obstacles"
 #: One GIF frame every this many control cycles (50 ms: 20 frames/s, real time).

@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass, replace
 
 from ippo_ctrl.robot.model import JOINT_NAMES
+from ippo_ctrl.scene.sampling import START_Q
 
 #: The twist of every UR arm's standard DH table (UR DH).
 DH_ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
@@ -36,6 +37,24 @@ LINKS = (
 )
 #: UR's joint names, base to wrist (the library's).
 JOINTS = JOINT_NAMES
+
+#: The collision layout of every UR arm (``limits.json``'s ``"collision"``, read by the library's
+#: ``CollisionLayout``): the base and the shoulder stand on the table; the wrists and the tool are checked against
+#: the base, the shoulder and the upper arm (the pairs an arm of this shape can bring together: the forearm and
+#: upper arm meet only at the elbow, where their capsules touch by design); the paper's five moving links
+#: carry the policy's ``d_obs`` feature, the tool with the last wrist.
+TABLE_EXEMPT = ("base_link", "shoulder_link")
+SELF_NEAR = ("wrist_1_link", "wrist_2_link", "wrist_3_link", "tool_link")
+SELF_FAR = ("base_link", "shoulder_link", "upper_arm_link")
+FEATURE_LINKS = {
+    "upper_arm_link": ("upper_arm_link",),
+    "forearm_link": ("forearm_link",),
+    "wrist_1_link": ("wrist_1_link",),
+    "wrist_2_link": ("wrist_2_link",),
+    "wrist_3_link": ("wrist_3_link", "tool_link"),
+}
+#: The start pose of every reach (the paper's, ``ippo_ctrl.scene.sampling.START_Q``) [rad].
+HOME = START_Q
 
 #: Position range of every joint but the elbow, and of the elbow (ur_description joint_limits.yaml: +-360 deg
 #: and +-180 deg; the datasheets give +-360 deg for every joint, but the arm blocks the elbow near +-180 deg).

@@ -23,6 +23,17 @@ TABLE_EXEMPT = ("base_link", "shoulder_link")
 #: Self-collision: any capsule on the wrist (and tool) against any on the base, shoulder or upper arm.
 WRIST = ("wrist_1_link", "wrist_2_link", "wrist_3_link", "tool_link")
 BODY = ("base_link", "shoulder_link", "upper_arm_link")
+#: The Panda (``RobotModel.from_name("panda")``): the base, the first link (it turns about the vertical) and
+#: the second (its capsule lies on joint 2's axis, so its height never changes) stand clear of the table; the
+#: SRDF of example-robot-data leaves the hand, the fingers and links 5-7 checked against links 0-2, and the
+#: fingers against link 5.
+PANDA_TABLE_EXEMPT = ("panda_link0", "panda_link1", "panda_link2")
+PANDA_MOVING = ("panda_link5", "panda_link6", "panda_link7", "panda_hand", "panda_leftfinger", "panda_rightfinger")
+PANDA_SELF = (
+    *((a, b) for a in ("panda_link0", "panda_link1", "panda_link2") for b in PANDA_MOVING),
+    ("panda_link5", "panda_leftfinger"),
+    ("panda_link5", "panda_rightfinger"),
+)
 
 
 class Clearances(NamedTuple):
@@ -65,7 +76,7 @@ class ClearanceOracle:
     """Surface distances of a robot's capsules to obstacle spheres, the table ``z = 0`` and each other.
 
     Args:
-        name: A shipped robot (``RobotModel.from_name``); the oracle loads its own copy.
+        name: A shipped robot (``RobotModel.from_name``: a UR, or ``"panda"``); the oracle loads its own copy.
     """
 
     def __init__(self, name: str = "ur5e") -> None:
@@ -77,10 +88,12 @@ class ClearanceOracle:
         self.radius = np.array([c.radius for c in caps])
         self.links = tuple(c.link for c in caps)
         self.names = tuple(c.name for c in caps)
-        self._table = np.array([link not in TABLE_EXEMPT for link in self.links])
-        pairs = [
-            (i, j) for i, li in enumerate(self.links) if li in WRIST for j, lj in enumerate(self.links) if lj in BODY
-        ]
+        if name == "panda":
+            exempt, checked = PANDA_TABLE_EXEMPT, set(PANDA_SELF)
+        else:
+            exempt, checked = TABLE_EXEMPT, {(a, b) for a in WRIST for b in BODY}
+        self._table = np.array([link not in exempt for link in self.links])
+        pairs = [(i, j) for i, li in enumerate(self.links) for j, lj in enumerate(self.links) if (li, lj) in checked]
         self._self_i = np.array([i for i, _ in pairs], dtype=int)
         self._self_j = np.array([j for _, j in pairs], dtype=int)
 

@@ -18,15 +18,9 @@ import ippo_ctrl  # noqa: F401  (registers the env ids)
 from ippo_ctrl.control import Controller, ControllerConfig
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.robot.model import RobotModel
+from ippo_ctrl.scene.motion import ObstacleMotion, approaching_obstacle
 from ippo_ctrl.scene.shapes import Sphere
-from ippo_ctrl.sim.closed_loop import (
-    ClosedLoop,
-    ClosedLoopConfig,
-    ObstacleMotion,
-    approaching_obstacle,
-    first_success,
-    scene_for_seed,
-)
+from ippo_ctrl.sim.closed_loop import ClosedLoop, ClosedLoopConfig, first_success, scene_for_seed
 from ippo_ctrl.training.rl.evaluate import VALIDATION_SEED_BASE
 from tests.hil_helpers import LOOP_SEEDS, clearance_margins
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ippo_ctrl import Sphere
-from ippo_ctrl.robot import FEATURE_LINKS, CollisionModel, RobotModel
+from ippo_ctrl.robot import CollisionModel, RobotModel
 from ippo_ctrl.scene.sampling import START_Q
 
 
@@ -149,7 +149,8 @@ def test_witness_points_and_normal_are_consistent(robot: RobotModel) -> None:
 
 def test_feature_is_the_minimum_over_the_five_moving_links(robot: RobotModel) -> None:
     rng = np.random.default_rng(15)
-    feature_links = {link for group in FEATURE_LINKS.values() for link in group}
+    groups = robot.collision_layout.feature_links
+    feature_links = {link for group in groups.values() for link in group}
     for _ in range(100):
         q, spheres = random_scene(robot, rng)
         model = CollisionModel(robot, spheres)
@@ -162,7 +163,7 @@ def test_feature_is_the_minimum_over_the_five_moving_links(robot: RobotModel) ->
                 if p.kind == "obstacle" and p.obstacle == k and p.link in feature_links
             )
             assert d_obs[k] == pytest.approx(expected, abs=1e-12)
-    assert set(FEATURE_LINKS) == {"upper_arm_link", "forearm_link", "wrist_1_link", "wrist_2_link", "wrist_3_link"}
+    assert set(groups) == {"upper_arm_link", "forearm_link", "wrist_1_link", "wrist_2_link", "wrist_3_link"}
 
 
 def test_base_and_shoulder_do_not_count_in_the_feature(robot: RobotModel) -> None:

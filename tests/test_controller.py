@@ -79,7 +79,7 @@ def test_public_names_are_exported() -> None:
 @pytest.mark.parametrize(
     ("changes", "message"),
     [
-        ({"mode": "ik"}, "ControllerConfig.mode must be one of policy, hybrid. Got: 'ik'"),
+        ({"mode": "ik"}, "ControllerConfig.mode must be one of policy, hybrid, model, shield. Got: 'ik'"),
         ({"control_rate_hz": -1.0}, "ControllerConfig.control_rate_hz must be a finite number in (0.0, inf]"),
         ({"velocity_scale": 1.5}, "ControllerConfig.velocity_scale must be a finite number in (0.0, 1.0]"),
         ({"control_rate_hz": 1000.0}, "ControllerConfig.safety.dt_s must be 1 / control_rate_hz = 0.001 s"),

@@ -5,8 +5,10 @@ from __future__ import annotations
 import importlib.util
 import re
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = REPO / "examples"
@@ -18,6 +20,31 @@ def test_controller_loop_example_reaches_sub_millimetre() -> None:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     assert module.main() < 1e-3  # hybrid mode: the model-based term finishes the reach
+
+
+def _example(name: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(name.removesuffix(".py"), EXAMPLES / name)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_shield_example_keeps_every_clearance_and_brakes_on_dropouts() -> None:
+    results = _example("02_shield.py").main(seconds=1.5)
+    assert {"ur5e random", "ur5e teleop"} <= set(results)
+    for name, r in results.items():
+        assert r["min_clearance_m"] >= 0.01 - 1e-6, name  # the table's clearance, the smallest
+        assert r["limited"], name  # both streams ask for more than the arm may do
+    assert results["ur5e teleop"]["limited"]["command not finite"] > 0
+    assert results["ur5e random"]["limited"]["velocity"] > 0
+
+
+def test_a_stable_baselines3_policy_runs_through_the_shield() -> None:
+    pytest.importorskip("stable_baselines3")
+    result = _example("03_sb3_shield.py").main(steps=512)
+    assert result["min_clearance_m"] >= 0.01 - 1e-6
+    assert np.isfinite(result["error_m"])
 
 
 def test_readme_python_blocks_run_in_order() -> None:

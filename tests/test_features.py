@@ -18,7 +18,6 @@ from ippo_ctrl.policy.features import (
     observation_size,
 )
 from ippo_ctrl.robot import CollisionModel, RobotModel
-from ippo_ctrl.robot.collision import FEATURE_LINKS
 from ippo_ctrl.scene.sampling import START_Q, Scene, SceneSampler
 from tests.dh_oracle import dh_frames
 
@@ -125,7 +124,7 @@ def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
 
 def _feature_capsules(robot: RobotModel, q: np.ndarray) -> list[tuple[np.ndarray, np.ndarray, float]]:
     """The five moving links' capsules in the base frame: (end a, end b, radius)."""
-    links = {link for group in FEATURE_LINKS.values() for link in group}
+    links = {link for group in robot.collision_layout.feature_links.values() for link in group}
     out = []
     for cap in robot.capsules:
         if cap.link in links:

@@ -219,13 +219,14 @@ def test_filter_qp_is_build_qp_of_its_constraints(seed: int) -> None:
         assert st.admits(x) == all(c.violation(x) <= 0.0 for _, c in st.constraints())
 
 
-def test_the_brake_keeps_the_limits_and_ignores_the_obstacles() -> None:
+def test_the_brake_keeps_the_limits_and_ignores_moving_obstacles() -> None:
     robot = RobotModel.from_name("ur5e")
     q = np.array(START_Q)
-    f = _filter([Sphere(robot.tcp_position(q) + np.array([0.0, 0.0, 0.06]), 0.05)])
+    center = robot.tcp_position(q) + np.array([0.0, 0.0, 0.06])
+    f = _filter([Sphere(center, 0.05, np.array([0.0, 0.0, -0.05]))])
     res = f.brake(_state(q), np.zeros(6))
     assert res.status == "ok" and res.x is not None and not np.any(res.x)  # rest keeps every row: unchanged
-    # The obstacle rows take no part in a stop: a brake velocity toward the sphere passes unchanged.
+    # A moving obstacle's rows take no part in a stop: a brake velocity toward the sphere passes unchanged.
     toward = np.linalg.pinv(robot.frame_jacobian(q, robot.tcp_frame)[:3]) @ np.array([0.0, 0.0, 1.0])
     small = 0.5 * robot.limits.jerk * 0.002**2 * toward / np.max(np.abs(toward))
     res = f.brake(_state(q), small)
@@ -235,6 +236,13 @@ def test_the_brake_keeps_the_limits_and_ignores_the_obstacles() -> None:
     assert res.status == "limited" and res.x is not None
     assert np.all(np.abs(res.x) <= robot.limits.jerk * 0.002**2 + 1e-12)
     assert np.all(res.x * small >= -1e-15) and np.all(np.abs(res.x) <= np.abs(100.0 * small))
+    # Among static obstacles their rows join the table's: the same brake toward the sphere is steered.
+    still = _filter([Sphere(center, 0.05)])
+    res = still.brake(_state(q), small)
+    assert res.status == "limited" and res.x is not None and "obstacle" in res.active
+    jac = robot.frame_jacobian(q, robot.tcp_frame)[:3]
+    assert float((jac @ res.x)[2]) < float((jac @ small)[2])  # less toward the sphere than asked
+    assert np.all(res.x * small >= -1e-15) and np.all(np.abs(res.x) <= np.abs(small) + 1e-15)
 
 
 def test_filter_with_a_task_term_keeps_the_stack_rows() -> None:

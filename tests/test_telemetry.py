@@ -199,7 +199,8 @@ def test_each_run_rewrites_its_file(controller: Controller, tmp_path: Path) -> N
 
 def test_closed_loop_record_rebuilds_the_episode(tmp_path: Path) -> None:
     """A closed-loop episode with a moving obstacle: the record rebuilds its Trace and EpisodeResult exactly."""
-    from ippo_ctrl.sim.closed_loop import ClosedLoop, ClosedLoopConfig, approaching_obstacle, scene_for_seed
+    from ippo_ctrl.scene.motion import approaching_obstacle
+    from ippo_ctrl.sim.closed_loop import ClosedLoop, ClosedLoopConfig, scene_for_seed
 
     controller = Controller.from_pretrained("ur5e_reach_obstacles")
     scene, motion = approaching_obstacle(scene_for_seed(3, controller.robot), controller.robot, speed_m_s=0.5)

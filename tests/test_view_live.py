@@ -197,8 +197,7 @@ def test_the_closed_loop_feeds_the_view(controller: Controller, view: LiveView) 
 
 def test_a_record_replays_into_the_view(controller: Controller, view: LiveView, tmp_path: Path) -> None:
     pytest.importorskip("mcap")
-    from ippo_ctrl.view.live import replay_into
-    from ippo_ctrl.view.replay import read_record
+    from ippo_ctrl.view.replay import read_record, replay_into
 
     scene_on(controller)
     path = tmp_path / "run.mcap"

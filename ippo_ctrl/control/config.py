@@ -9,7 +9,9 @@ from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.safety import SafetyConfig
 
 #: The controller's modes.
-MODES = ("policy", "hybrid")
+MODES = ("policy", "hybrid", "model", "shield")
+#: The modes that run without a policy.
+MODELESS = ("model", "shield")
 
 
 def _check_number(value: object, name: str, low: float = 0.0, high: float = math.inf, open_low: bool = True) -> None:
@@ -28,7 +30,10 @@ class ControllerConfig:
         control_rate_hz: Control rate [Hz]; 500 (the UR e-Series servo rate). ``safety.dt_s`` must match.
         policy_rate_hz: Policy rate [Hz]; ``None`` takes the rate the policy was trained at
             (1 / ``env_kwargs["dt_s"]``, 20 Hz by default). ``control_rate_hz / policy_rate_hz`` must be whole.
-        mode: ``"policy"`` (the paper's setting) or ``"hybrid"`` (differential IK near the target).
+        mode: ``"policy"`` (the paper's setting), ``"hybrid"`` (differential IK near the target), ``"model"``
+            (no policy: the task term leads the whole reach, through the same smoother, filter and guard) or
+            ``"shield"`` (no policy and no target: the caller's own joint commands, see
+            :class:`~ippo_ctrl.control.Shield`).
         velocity_scale, acceleration_scale, jerk_scale: Fractions (0, 1] of the robot's limits to enforce.
         safety: Clearances [m], influence distance [m], margins and QP solver (:class:`SafetyConfig`).
         tracking_tolerance_rad: Largest gap between the measured position and the last command at rest [rad].

@@ -23,7 +23,9 @@ One cycle of :meth:`Controller.step`, in order:
    In ``"hybrid"`` mode, within ``hybrid_radius_m`` of the target (with hysteresis), and for the rest of the
    reach once the policy has stalled (the TCP no ``stall_progress_m`` closer in ``stall_s``), a model-based
    task term leads instead: the damped-least-squares joint velocity for the TCP velocity ``k (p_t - p_e)``,
-   reached through Ruckig's velocity interface (so it is jerk-limited before the filter sees it).
+   reached through Ruckig's velocity interface (so it is jerk-limited before the filter sees it). ``"model"``
+   mode has no policy: the task term leads the whole reach. ``"shield"`` mode (:class:`~ippo_ctrl.control.Shield`)
+   has neither policy nor target: Ruckig follows the caller's own joint command.
 4. **Safety filter**: the smoothed velocity is the QP's reference (:class:`~ippo_ctrl.safety.SafetyFilter`);
    unchanged when it is already safe, else the closest safe velocity. When the task term leads and its
    velocity is not safe, the task itself joins the QP's objective (``task_weight``), so that the joints the
@@ -31,10 +33,9 @@ One cycle of :meth:`Controller.step`, in order:
 5. **Final guard**: the outgoing command is checked against every limit (position, velocity, acceleration,
    jerk from the previous command) and every clearance; a failure brakes.
 
-The controlled stop is Ruckig braking to rest at the acceleration and jerk limits; once at rest the status is
-``"stopped"`` and stays so until :meth:`Controller.resume` (or :meth:`Controller.reset`). The controller
-integrates its own command (``q, qd, qdd``); the measured state is checked against it, not fed back, as a
-position-streaming interface (``servoj``) expects.
+The controlled stop is Ruckig braking to rest at the acceleration and jerk limits; at rest the status is
+``"stopped"`` until :meth:`Controller.resume` (or :meth:`Controller.reset`). The controller integrates its own
+command (``q, qd, qdd``); the measured state is checked against it, not fed back, as ``servoj`` expects.
 """
 
 from __future__ import annotations
@@ -42,13 +43,13 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 
 import numpy as np
 
 from ippo_ctrl import _validate
 from ippo_ctrl.control.checks import speed_problem, target_problem, time_problem
-from ippo_ctrl.control.config import ControllerConfig
+from ippo_ctrl.control.config import MODELESS, ControllerConfig
 from ippo_ctrl.control.smoothing import Smoother
 from ippo_ctrl.control.types import Diagnostics, JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError, IppoCtrlError
@@ -61,7 +62,6 @@ from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import JointLimits, RobotModel
 from ippo_ctrl.safety import MotionState, SafetyFilter, TaskTerm
 from ippo_ctrl.safety._kernels import advance, within_limits
-from ippo_ctrl.scene.sampling import START_Q
 from ippo_ctrl.scene.shapes import Sphere
 from ippo_ctrl.scene.tracking import VelocityTracker
 
@@ -84,7 +84,8 @@ class Controller:
     """A policy behind the safety filter and the smoother.
 
     Args:
-        policy: The deployable policy (:class:`~ippo_ctrl.policy.policy.Policy`); any policy, even a random one.
+        policy: The deployable policy (:class:`~ippo_ctrl.policy.policy.Policy`), any, even a random one; ``None``
+            with ``mode="model"`` (or ``"shield"``), which then needs ``robot``.
         robot: The kinematic model; default: the robot the policy was trained on (``spec.observation.robot``),
             whose TCP is the end-effector of the policy's observation.
         config: See :class:`ControllerConfig`; inconsistent settings raise :class:`ConfigurationError` here.
@@ -98,7 +99,7 @@ class Controller:
 
     def __init__(
         self,
-        policy: Policy,
+        policy: Policy | None,
         robot: RobotModel | None = None,
         config: ControllerConfig | None = None,
         *,
@@ -107,37 +108,18 @@ class Controller:
         self.config = config = ControllerConfig() if config is None else config
         if not isinstance(config, ControllerConfig):
             raise ConfigurationError(f"config must be a ControllerConfig. Got: {type(config).__name__}")
-        spec = policy.spec.observation
+        if (policy is None) != (config.mode in MODELESS):
+            raise ConfigurationError(
+                f"mode {config.mode!r} runs without a policy: Controller(None, robot, config)"
+                if policy is not None
+                else f"mode {config.mode!r} needs a policy; without one use ControllerConfig(mode='model')"
+            )
         if robot is None:
-            robot = RobotModel.from_name(spec.robot)
-        # A shipped robot's URDF is named after it (RobotModel.from_name).
-        ours = dataclasses.replace(spec, robot=robot.urdf_path.stem, tcp_frame=robot.tcp_frame)
-        check_match(spec.differences(ours), "the Controller's robot", REMEDY, allow_mismatch)
+            if policy is None:
+                raise ConfigurationError("a Controller without a policy needs its robot: Controller(None, robot)")
+            robot = RobotModel.from_name(policy.spec.observation.robot)
         self.robot = robot
         self.policy = policy
-        nq = robot.nq
-        if policy.action_size != nq:
-            raise ConfigurationError(f"policy action_size must be {nq} (one per joint). Got: {policy.action_size}")
-        #: The observation the policy gets (its spec, with ``config.far_distance_m`` for empty slots if set).
-        self.observation_spec: ObservationSpec = (
-            spec if config.far_distance_m is None else dataclasses.replace(spec, far_distance_m=config.far_distance_m)
-        )
-        #: How the policy's action becomes a joint target.
-        self.action_spec: ActionSpec = policy.spec.action
-        layer = policy.clearance_layer
-        #: The policy's clearance layer as the controller applies it: the obstacles' rows alone, which the
-        #: observation gives; the table and self pairs are the safety filter's (the same pairs, kept every
-        #: cycle), so the layer does not query them again. None for a policy without a layer.
-        self.clearance_layer: ClearanceLayer | None = None if layer is None else dataclasses.replace(layer, robot="")
-        policy_dt = self.action_spec.dt_s
-        policy_rate = config.policy_rate_hz if config.policy_rate_hz is not None else 1.0 / policy_dt
-        ratio = config.control_rate_hz / policy_rate
-        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
-            raise ConfigurationError(
-                "control_rate_hz / policy_rate_hz must be a whole number. "
-                f"Got: {config.control_rate_hz} / {policy_rate}"
-            )
-        self.policy_period = round(ratio)  # control cycles per policy query
 
         base = robot.limits
         self.limits = JointLimits(
@@ -153,7 +135,6 @@ class Controller:
         self._q_low = self.limits.lower + margin
         self._q_high = self.limits.upper - margin
         self.collision = CollisionModel(robot)
-        self.features = Features(robot, self.collision if spec.n_obstacles else None, spec.obstacle_features)
         self.safety_filter = SafetyFilter(robot, self.collision, self.limits, config.safety)
         self.smoother = Smoother(self.limits, self.dt_s)
         # The final guard's limits with their rounding slack, precomputed for the hot path.
@@ -164,16 +145,48 @@ class Controller:
         self._target_velocity = np.zeros(3)
         self._target_tracker = VelocityTracker()
         self._obstacle_tracker = VelocityTracker()
-        self._need = {
-            "obstacle": config.safety.obstacle_clearance_m,
-            "table": config.safety.table_clearance_m,
-            "self": config.safety.self_clearance_m,
-        }
+        self._need = {kind: getattr(config.safety, f"{kind}_clearance_m") for kind in ("obstacle", "table", "self")}
+        #: Shield mode: this cycle's smoothed command from the last one, set by :class:`~ippo_ctrl.control.Shield`.
+        self._reference: Callable[[MotionState], MotionState] | None = None
+        #: The policy's observation (its spec, ``config.far_distance_m`` for empty slots if set), the mapping of
+        #: its action to a joint target, its clearance layer as the controller applies it (the obstacles' rows
+        #: alone, which the observation gives: the table and self pairs are the safety filter's, kept every
+        #: cycle), its features and the control cycles per query; ``None`` (1) without a policy.
+        self.observation_spec: ObservationSpec | None = None
+        self.action_spec: ActionSpec | None = None
+        self.clearance_layer: ClearanceLayer | None = None
+        self.features: Features | None = None
+        self.policy_period = 1
         self._scene_issue = self._scene_problem()
         self.reset()
+        if policy is not None:
+            self._take_policy(policy, allow_mismatch)
+
+    def _take_policy(self, policy: Policy, allow_mismatch: bool) -> None:
+        """Check ``policy`` against the robot and the rates, and set up its observation, action and query."""
+        robot, config, spec = self.robot, self.config, policy.spec.observation
+        # A shipped robot's URDF is named after it (RobotModel.from_name).
+        ours = dataclasses.replace(spec, robot=robot.urdf_path.stem, tcp_frame=robot.tcp_frame)
+        check_match(spec.differences(ours), "the Controller's robot", REMEDY, allow_mismatch)
+        if policy.action_size != robot.nq:
+            raise ConfigurationError(
+                f"policy action_size must be {robot.nq} (one per joint). Got: {policy.action_size}"
+            )
+        far = config.far_distance_m
+        self.observation_spec = spec if far is None else dataclasses.replace(spec, far_distance_m=far)
+        self.action_spec = policy.spec.action
+        layer = policy.clearance_layer
+        self.clearance_layer = None if layer is None else dataclasses.replace(layer, robot="")
+        policy_rate = config.policy_rate_hz if config.policy_rate_hz is not None else 1.0 / self.action_spec.dt_s
+        ratio = config.control_rate_hz / policy_rate
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            rates = f"{config.control_rate_hz} / {policy_rate}"
+            raise ConfigurationError(f"control_rate_hz / policy_rate_hz must be a whole number. Got: {rates}")
+        self.policy_period = round(ratio)
+        self.features = Features(robot, self.collision if spec.n_obstacles else None, spec.obstacle_features)
         # The policy checks that an observation describes its robot's TCP (forward kinematics); here, once,
         # on one of this controller's, so that its first query runs the network alone.
-        q0 = np.clip(np.array(START_Q, dtype=float), self.limits.lower, self.limits.upper)
+        q0 = np.clip(robot.home, self.limits.lower, self.limits.upper)
         policy.check_observation(self._observation(q0, robot.tcp_position(q0)), allow_mismatch)
 
     @classmethod
@@ -258,7 +271,7 @@ class Controller:
         """
         start = time.perf_counter()
         robot = self.robot
-        q = np.clip(np.array(START_Q, dtype=float), self.limits.lower, self.limits.upper)
+        q = np.clip(robot.home, self.limits.lower, self.limits.upper)
         tcp = robot.tcp_position(q)
         scratch = CollisionModel(robot, [Sphere(tcp + np.array([0.0, 0.0, 0.06]), 0.02, np.array([0.0, 0.0, -0.3]))])
         safety = SafetyFilter(robot, scratch, self.limits, self.config.safety)
@@ -395,13 +408,15 @@ class Controller:
         return self._clear_cycles * self.dt_s >= cfg.resume_after_s
 
     def _scene_problem(self) -> str:
+        if self.config.mode == "shield":  # the caller's commands: no target
+            return ""
         if self._target is None:
             return "no target: call set_target(xyz) first"
         return target_problem(self.robot, self.collision, self._target, self._need)
 
     def _run(self, cmd: MotionState) -> JointCommand:
         cfg = self.config
-        queried = self._cycle % self.policy_period == 0 or self._q_target is None
+        queried = self.policy is not None and (self._cycle % self.policy_period == 0 or self._q_target is None)
         if queried:
             answer = self._answer
             if answer is None:  # no query under way: the whole query now
@@ -414,7 +429,9 @@ class Controller:
             self._q_target = self._joint_target(q_seen, action)
         self._cycle += 1
         smoothed, task = None, None
-        if cfg.mode == "hybrid" and self._target is not None:
+        if self._reference is not None:
+            smoothed = self._reference(cmd)
+        elif cfg.mode in ("hybrid", "model") and self._target is not None:
             self.robot.forward(cmd.q)
             error = self._target - self.robot.tcp_position_now()
             distance = float(np.linalg.norm(error))
@@ -423,11 +440,13 @@ class Controller:
                 self._best_error_m, self._best_cycle = distance, self._cycle
             elif cfg.stall_s is not None and (self._cycle - self._best_cycle) * self.dt_s >= cfg.stall_s:
                 self._stalled = True
-            self._task_leads = self._stalled or distance < radius
+            self._task_leads = cfg.mode == "model" or self._stalled or distance < radius
             if self._task_leads:
                 task = self._task_term(cmd.q, error)
                 smoothed = self.smoother.track(cmd, self._task_velocity(task))
         if smoothed is None:
+            if self._q_target is None:  # no policy and no command this cycle (a bare shield-mode step): hold
+                self._q_target = cmd.q
             smoothed = self.smoother.step(cmd, self._q_target)
         fallback = task if task is not None and cfg.task_weight > 0 else None
         result = self.safety_filter.filter(cmd, smoothed.qd, fallback_task=fallback)

@@ -1,13 +1,15 @@
 """The robot: Pinocchio kinematics (:class:`RobotModel`) and Coal distances (:class:`CollisionModel`)."""
 
-from ippo_ctrl.robot.collision import FEATURE_LINKS, CollisionModel, Distances, PairInfo
-from ippo_ctrl.robot.model import JOINT_NAMES, ROBOTS, CapsuleGeometry, JointLimits, RobotModel, ShippedRobot
+from ippo_ctrl.robot.collision import CollisionModel, Distances, PairInfo
+from ippo_ctrl.robot.geometry import CapsuleGeometry, CollisionLayout
+from ippo_ctrl.robot.model import JOINT_NAMES, ROBOTS, URDF_ROBOTS, JointLimits, RobotModel, ShippedRobot
 
 __all__ = [
-    "FEATURE_LINKS",
     "JOINT_NAMES",
     "ROBOTS",
+    "URDF_ROBOTS",
     "CapsuleGeometry",
+    "CollisionLayout",
     "CollisionModel",
     "Distances",
     "JointLimits",

@@ -3,9 +3,10 @@
 Two queries, one geometry model:
 
 * :meth:`CollisionModel.obstacle_distances` is the paper's ``d_obs`` feature: for each obstacle, the shortest
-  distance to the five moving links (upper arm, forearm, wrist 1, wrist 2, wrist 3 with any tool), the base and
-  shoulder excluded. Each obstacle has its own ``GeometryData`` with only its pairs active, so Coal's
-  ``computeDistances`` returns the nearest pair directly and Python reads one result per obstacle.
+  distance to the robot's feature links (``robot.collision_layout.feature_links``; for a UR the paper's five
+  moving links: upper arm, forearm, wrist 1, wrist 2, wrist 3 with any tool). Each obstacle has its own
+  ``GeometryData`` with only its pairs active, so Coal's ``computeDistances`` returns the nearest pair
+  directly and Python reads one result per obstacle.
 * :meth:`CollisionModel.all_distances`: every (capsule, obstacle), (capsule end, table) and self-collision
   pair with the signed distance, both witness points and the normal (reads every pair: for tests and tools).
   A capsule meets the table through the two spheres at the ends of its segment (two pairs, ``PairInfo.end``):
@@ -34,26 +35,12 @@ import numpy as np
 import pinocchio as pin
 
 from ippo_ctrl.exceptions import InvalidInputError
-from ippo_ctrl.robot.model import CapsuleGeometry, RobotModel
+from ippo_ctrl.robot.geometry import CapsuleGeometry
+from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.scene.shapes import HalfSpace, Sphere
 
-#: The paper's five moving links, each with the link frames whose capsules belong to it.
-FEATURE_LINKS: dict[str, tuple[str, ...]] = {
-    "upper_arm_link": ("upper_arm_link",),
-    "forearm_link": ("forearm_link",),
-    "wrist_1_link": ("wrist_1_link",),
-    "wrist_2_link": ("wrist_2_link",),
-    "wrist_3_link": ("wrist_3_link", "tool_link"),
-}
 #: The default table: its top is the plane z = 0 that the robot base stands on.
 TABLE_TOP = HalfSpace.table_top(0.0)
-#: Links that stand on the table by design and are not checked against it.
-TABLE_EXEMPT_LINKS = ("base_link", "shoulder_link")
-#: Self-collision pairs: any capsule of the first group against any of the second.
-SELF_COLLISION_GROUPS = (
-    ("wrist_1_link", "wrist_2_link", "wrist_3_link", "tool_link"),
-    ("base_link", "shoulder_link", "upper_arm_link"),
-)
 
 
 #: One of near_set's groups: (GeometryData, its results, member pair indices, kind, the members' results,
@@ -203,7 +190,8 @@ def _capsule_object(robot: RobotModel, capsule: CapsuleGeometry) -> pin.Geometry
     a, b = np.asarray(capsule.a, dtype=float), np.asarray(capsule.b, dtype=float)
     axis = b - a
     half_length = float(np.linalg.norm(axis)) / 2
-    rotation = pin.Quaternion.FromTwoVectors(np.array([0.0, 0.0, 1.0]), axis / (2 * half_length)).matrix()
+    z = np.array([0.0, 0.0, 1.0])
+    rotation = np.eye(3) if half_length == 0.0 else pin.Quaternion.FromTwoVectors(z, axis / (2 * half_length)).matrix()
     frame_id = robot.model.getFrameId(capsule.link)
     frame = robot.model.frames[frame_id]
     placement = frame.placement * pin.SE3(rotation, (a + b) / 2)
@@ -256,6 +244,7 @@ class CollisionModel:
             if not isinstance(obs, Sphere):
                 raise InvalidInputError(f"obstacles[{i}] must be a Sphere. Got: {type(obs).__name__}")
         robot = self.robot
+        layout = robot.collision_layout
         gm = pin.GeometryModel()
         capsule_ids = [gm.addGeometryObject(_capsule_object(robot, c)) for c in robot.capsules]
         obstacle_ids = [
@@ -279,18 +268,16 @@ class CollisionModel:
             # past level (its gradient changes at once, and a distance row sees the far end's approach only
             # when it is already nearest, too late to brake within the jerk limit).
             for cap in robot.capsules:
-                if cap.link not in TABLE_EXEMPT_LINKS:
+                if cap.link not in layout.table_exempt:
                     for end in ("a", "b"):
                         sphere_id = gm.addGeometryObject(_end_sphere_object(robot, cap, end))
                         gm.addCollisionPair(pin.CollisionPair(sphere_id, table_id))
                         pairs.append(PairInfo("table", cap.link, cap.name, "table", end=end))
         if self.self_collision:
-            near, far = SELF_COLLISION_GROUPS
+            checked = set(layout.self_pairs)  # (link, other link), each pair once in its layout's order
             for cid, cap in zip(capsule_ids, robot.capsules, strict=True):
-                if cap.link not in near:
-                    continue
                 for oid, other in zip(capsule_ids, robot.capsules, strict=True):
-                    if other.link in far:
+                    if (cap.link, other.link) in checked:
                         gm.addCollisionPair(pin.CollisionPair(cid, oid))
                         pairs.append(PairInfo("self", cap.link, cap.name, other.name, other_link=other.link))
 
@@ -300,11 +287,22 @@ class CollisionModel:
         self._pair_frame = np.array([frame_of(p.link) for p in pairs], dtype=int)
         self._pair_other_frame = np.array([frame_of(p.other_link) if p.other_link else -1 for p in pairs], dtype=int)
         self._pair_obstacle = np.array([p.obstacle for p in pairs], dtype=int)
+        # capsule_speed's points: both ends of every capsule, with their frame and radius
+        self._capsule_frame_list = [frame_of(c.link) for c in robot.capsules for _ in (0, 1)]
+        self._capsule_frames = np.array(self._capsule_frame_list, dtype=int)
+        self._capsule_ends = np.array([end for c in robot.capsules for end in (c.a, c.b)], dtype=float).reshape(-1, 3)
+        self._capsule_end_radius = np.array([c.radius for c in robot.capsules for _ in (0, 1)], dtype=float)
+        capsule_index = {c.name: i for i, c in enumerate(robot.capsules)}
+        none = len(robot.capsules)
+        self._pair_capsule = np.array([capsule_index[p.capsule] for p in pairs], dtype=int)
+        self._pair_other_capsule = np.array(
+            [capsule_index.get(p.other, none) if p.kind == "self" else none for p in pairs], dtype=int
+        )
         self._all_data = pin.GeometryData(gm)
         for req in self._all_data.distanceRequests:
             req.enable_signed_distance = True
         # One GeometryData per obstacle with only (feature-link capsule, that obstacle) pairs active.
-        feature_links = {link for group in FEATURE_LINKS.values() for link in group}
+        feature_links = {link for group in layout.feature_links.values() for link in group}
         self._feature_data: list[pin.GeometryData] = []
         for k in range(len(obstacles)):
             gd = pin.GeometryData(gm)
@@ -449,19 +447,29 @@ class CollisionModel:
         )
 
     def near_set(
-        self, q: object, influence_m: float, jacobians: bool = False, obstacle_reach_m: np.ndarray | None = None
+        self,
+        q: object,
+        influence_m: float,
+        jacobians: bool = False,
+        obstacle_reach_m: np.ndarray | None = None,
+        pair_reach_m: np.ndarray | None = None,
+        kinematics_done: bool = False,
     ) -> tuple[float, NearSet]:
         """The smallest signed distance [m] over all pairs and every pair closer than ``influence_m`` [m].
 
         Runs forward kinematics at ``q`` [rad] into the robot's ``data``; with ``jacobians`` it runs
         ``computeJointJacobians`` and ``updateFramePlacements`` instead, so that frame Jacobians can be read
-        at ``q`` afterwards (what the safety filter needs next). ``obstacle_reach_m`` (n_obstacles,) widens
-        the influence distance of each obstacle's pairs by that much [m] (a moving obstacle's). Returns
-        ``(inf, empty)`` without pairs.
+        at ``q`` afterwards (what the safety filter needs next); ``kinematics_done``: the caller has just run
+        those at ``q``. ``obstacle_reach_m`` (n_obstacles,) widens the influence distance of each obstacle's
+        pairs by that much [m] (a moving obstacle's); ``pair_reach_m`` (one per pair of :attr:`pairs`) widens
+        each pair's by its own amount [m] (:meth:`pair_speeds` times a time: how far the arm closes it).
+        Returns ``(inf, empty)`` without pairs.
         """
         q = self.robot.check_q(q)
         model, data, gm = self.robot.model, self.robot.data, self.geometry_model
-        if jacobians:
+        if kinematics_done:
+            pass
+        elif jacobians:
             pin.computeJointJacobians(model, data, q)
             pin.updateFramePlacements(model, data)
         else:
@@ -481,13 +489,18 @@ class CollisionModel:
             reach = influence_m
             if obstacle_reach_m is not None and obstacle >= 0:
                 reach += obstacle_reach_m[obstacle]
-            if best >= reach:
+            own = None
+            if pair_reach_m is not None:
+                own = (pair_reach_m[list(members)] + reach).tolist()
+                if best >= max(own):
+                    continue
+            elif best >= reach:
                 continue
             start = bounds[kind][0] if kind in bounds else len(index)
             both = kind == "self"  # the other witness point moves only for self pairs; else p_o = p_r + d n
-            for i, res in zip(members, mine, strict=True):
+            for m, (i, res) in enumerate(zip(members, mine, strict=True)):
                 d = res.min_distance
-                if d < reach:
+                if d < (reach if own is None else own[m]):
                     index.append(i)
                     dist.append(d)
                     p_robot.append(res.getNearestPoint1())
@@ -517,6 +530,27 @@ class CollisionModel:
             self._pair_obstacle[rows],
             bounds,
         )
+
+    def pair_speeds(self, qd: np.ndarray) -> np.ndarray:
+        """Per pair of :attr:`pairs`, a bound [m/s] on how fast joint velocity ``qd`` [rad/s] closes it: the
+        fastest surface point of its robot capsule (and, for a self pair, of the other capsule too), from the
+        joint Jacobians and frame placements in the robot's ``data`` (``computeJointJacobians`` and
+        ``updateFramePlacements`` at the configuration, as :meth:`near_set` with ``jacobians`` runs them).
+
+        A rigid body's point velocity is affine in the point, so its norm over a segment peaks at an end; a
+        point of the capsule's surface moves at most ``|omega| r`` faster than its segment's nearest point."""
+        data = self.robot.data
+        frames = [data.oMf[f] for f in self._capsule_frame_list]
+        rot = np.array([m.rotation for m in frames])
+        pos = np.array([m.translation for m in frames])
+        ends = np.einsum("kij,kj->ki", rot, self._capsule_ends) + pos  # (2k, 3) world points
+        weights = self.robot.frame_support[self._capsule_frames] * qd  # (2k, nv)
+        jac = data.J
+        linear, angular = weights @ jac[:3].T, weights @ jac[3:].T
+        speed = np.linalg.norm(linear + np.cross(angular, ends), axis=1)
+        speed += np.linalg.norm(angular, axis=1) * self._capsule_end_radius
+        per_capsule = np.append(speed.reshape(-1, 2).max(axis=1), 0.0)  # the last: no other capsule
+        return per_capsule[self._pair_capsule] + per_capsule[self._pair_other_capsule]
 
     def near_pairs(self, q: object, influence_m: float) -> tuple[float, list[NearPair]]:
         """:meth:`near_set` as a list of :class:`NearPair` (for tools and tests; the filter uses the arrays)."""

@@ -24,6 +24,7 @@ import pinocchio as pin
 from ippo_ctrl import _validate
 from ippo_ctrl._resources import data_dir
 from ippo_ctrl.exceptions import DataFileError, InvalidInputError
+from ippo_ctrl.robot.geometry import CapsuleGeometry, CollisionLayout
 
 
 class ShippedRobot(NamedTuple):
@@ -55,6 +56,19 @@ def _shipped_robots() -> dict[str, ShippedRobot]:
             robots[f"{arm}_{gripper}"] = ShippedRobot(arm, f"{arm}_{gripper}.urdf", str(spec["tcp_frame"]), gripper)
     return robots
 
+
+def _urdf_robots() -> dict[str, Path]:
+    """Arms whose URDF comes from another package: each ``robots/<name>/robot.json`` (read by :meth:`from_name`)."""
+    try:
+        root = data_dir("robots")
+    except DataFileError:
+        return {}
+    return {path.parent.name: path for path in sorted(root.glob("*/robot.json"))}
+
+
+#: Arms loaded by name from another package's URDF (``robots/<name>/robot.json``): ``"panda"`` (the Franka
+#: Emika Panda of ``example-robot-data``, the ``panda`` extra).
+URDF_ROBOTS: dict[str, Path] = _urdf_robots()
 
 #: Robot descriptions that ship with the package, by name: the UR e-Series arms (``"ur3e"``, ``"ur5e"``,
 #: ``"ur10e"``, ``"ur16e"``, ``"ur20"``, ``"ur30"``) and each with each shipped tool (``"ur5e_2f140"``, ...).
@@ -105,24 +119,15 @@ class JointLimits:
                 raise InvalidInputError(f"JointLimits.{name} must be > 0. Got: {getattr(self, name)}")
 
 
-@dataclass(frozen=True)
-class CapsuleGeometry:
-    """A collision capsule fixed to a link: segment ``a``-``b`` in the link frame [m] and ``radius`` [m]."""
-
-    link: str
-    name: str
-    a: tuple[float, float, float]
-    b: tuple[float, float, float]
-    radius: float
-
-
 class RobotModel:
-    """Kinematics of one robot description.
+    """Kinematics of one robot description: a shipped robot (:meth:`from_name`) or any arm of revolute joints
+    from its URDF (:meth:`from_urdf`).
 
     Args:
         urdf_path: The URDF to load (revolute joints only).
-        limits_path: JSON with the acceleration and jerk limits and the collision capsules: the arm's under
-            ``"capsules"``, each tool's under ``"grippers"`` (written with the URDF by ``robots/make_urdf.py``).
+        limits_path: JSON with the acceleration and jerk limits, the collision capsules (the arm's under
+            ``"capsules"``, each tool's under ``"grippers"``) and the collision layout (``"collision"``, see
+            :class:`CollisionLayout`), written with the URDF by ``robots/make_urdf.py``.
         tcp_frame: Name of the frame whose origin is the tool centre point.
         gripper: The tool of ``limits_path``'s ``"grippers"`` that the URDF carries on its flange, whose
             capsules join the arm's; ``None`` for the bare arm.
@@ -131,15 +136,6 @@ class RobotModel:
     def __init__(self, urdf_path: Path, limits_path: Path, tcp_frame: str, gripper: str | None = None) -> None:
         if not Path(urdf_path).is_file():
             raise DataFileError(f"URDF not found: {urdf_path}")
-        self.urdf_path = Path(urdf_path)
-        self.model: pin.Model = pin.buildModelFromUrdf(str(urdf_path))
-        self.data: pin.Data = self.model.createData()
-        self.nq: int = self.model.nq
-        self.joint_names: tuple[str, ...] = tuple(self.model.names[1:])
-        self.frame_names: tuple[str, ...] = tuple(f.name for f in self.model.frames)
-        self.link_names: tuple[str, ...] = tuple(f.name for f in self.model.frames if f.type == pin.FrameType.BODY)
-        self.tcp_frame = _validate.known_name(tcp_frame, self.frame_names, "TCP frame")
-        self._tcp_id = self.model.getFrameId(tcp_frame)
         try:
             spec = json.loads(Path(limits_path).read_text())
             accel, jerk = spec["acceleration"], spec["jerk"]
@@ -150,21 +146,53 @@ class RobotModel:
                 CapsuleGeometry(c["link"], c["name"], tuple(c["a"]), tuple(c["b"]), float(c["radius"]))
                 for c in (*spec["capsules"], *(grippers[gripper]["capsules"] if gripper is not None else ()))
             ]
+            layout = CollisionLayout.from_json(spec["collision"])
+            home = spec["home"]
         except (OSError, KeyError, TypeError, ValueError) as exc:
             raise DataFileError(f"cannot read limits and capsules from {limits_path}: {exc}") from exc
+        model = pin.buildModelFromUrdf(str(urdf_path))
+        self._setup(model, Path(urdf_path), tcp_frame, accel, jerk, capsules, layout, home)
+
+    def _setup(
+        self,
+        model: pin.Model,
+        urdf_path: Path,
+        tcp_frame: str,
+        acceleration: object,
+        jerk: object,
+        capsules: list[CapsuleGeometry],
+        layout: CollisionLayout,
+        home: object = None,
+    ) -> None:
+        self.urdf_path = urdf_path
+        self.model: pin.Model = model
+        self.data: pin.Data = model.createData()
+        self.nq: int = model.nq
+        self.joint_names: tuple[str, ...] = tuple(model.names[1:])
+        self.frame_names: tuple[str, ...] = tuple(f.name for f in model.frames)
+        self.link_names: tuple[str, ...] = tuple(f.name for f in model.frames if f.type == pin.FrameType.BODY)
+        self.tcp_frame = _validate.known_name(tcp_frame, self.frame_names, "TCP frame")
+        self._tcp_id = model.getFrameId(tcp_frame)
         self.limits = JointLimits(
-            lower=self.model.lowerPositionLimit.copy(),
-            upper=self.model.upperPositionLimit.copy(),
-            velocity=self.model.velocityLimit.copy(),
-            acceleration=accel,
+            lower=model.lowerPositionLimit.copy(),
+            upper=model.upperPositionLimit.copy(),
+            velocity=model.velocityLimit.copy(),
+            acceleration=acceleration,
             jerk=jerk,
-            effort=self.model.effortLimit.copy(),
+            effort=model.effortLimit.copy(),
         )
+        #: A start configuration [rad], shape (nq,): the shipped UR arms' paper start pose, a ``robot.json``'s
+        #: ``home``, else the middle of each joint's range.
+        self.home: np.ndarray = (
+            (self.limits.lower + self.limits.upper) / 2 if home is None else _validate.vector(home, self.nq, "home")
+        )
+        self.home.setflags(write=False)
         #: Collision capsules of the links present in this model, in URDF order.
         self.capsules: tuple[CapsuleGeometry, ...] = tuple(c for c in capsules if c.link in self.link_names)
+        #: Which capsule pairs the collision model checks (:class:`CollisionLayout`).
+        self.collision_layout = layout
         #: ``frame_support[f, i]`` is 1 when velocity ``i`` moves frame ``f`` (its joint supports the frame), else
         #: 0: a world-frame joint Jacobian times this row is the frame's Jacobian (the distance rows use it).
-        model = self.model
         self.frame_support = np.zeros((len(model.frames), model.nv))
         for f, frame in enumerate(model.frames):
             for j in model.supports[frame.parentJoint]:
@@ -172,24 +200,75 @@ class RobotModel:
                     self.frame_support[f, model.idx_vs[j] : model.idx_vs[j] + model.nvs[j]] = 1.0
 
     @classmethod
+    def from_urdf(
+        cls, path: str | Path, srdf: str | Path | None = None, tcp_frame: str | None = None, **options: object
+    ) -> RobotModel:
+        """Any arm of revolute joints from its URDF (and SRDF).
+
+        ``options``: ``home`` (a start configuration [rad]; default the middle of each joint's range) and
+        everything :func:`ippo_ctrl.robot.urdf.read` takes: ``acceleration`` and ``jerk`` (the limits a URDF
+        cannot hold), ``collision`` (capsules instead of the URDF's shapes), ``locked_joints``,
+        ``package_dirs``, ``samples``, ``seed``.
+        """
+        from ippo_ctrl.robot import urdf
+
+        home = options.pop("home", None)
+        arm = urdf.read(path, srdf, tcp_frame, **options)  # type: ignore[arg-type]
+        robot = cls.__new__(cls)
+        robot._setup(arm.model, arm.path, arm.tcp_frame, arm.acceleration, arm.jerk, arm.capsules, arm.layout, home)
+        return robot
+
+    @classmethod
     def from_name(cls, name: str = "ur5e", gripper: str | None = None) -> RobotModel:
-        """Load a shipped robot (:data:`ROBOTS`).
+        """Load a shipped robot (:data:`ROBOTS`, :data:`URDF_ROBOTS`).
 
         Args:
             name: A UR e-Series arm, ``"ur3e"``, ``"ur5e"``, ``"ur10e"``, ``"ur16e"``, ``"ur20"`` or ``"ur30"``
-                (TCP at the flange, ``tool0``), or an arm with its tool, such as ``"ur5e_2f140"``.
+                (TCP at the flange, ``tool0``), or an arm with its tool, such as ``"ur5e_2f140"``; or
+                ``"panda"``, the Franka Emika Panda with its hand (TCP ``panda_hand_tcp``, fingers locked open;
+                the ``panda`` extra).
             gripper: A tool for the arm ``name``: ``"2f140"`` (a Robotiq 2F-140-sized gripper, TCP ``tcp``
                 0.20 m past the flange). ``from_name("ur10e", gripper="2f140")`` is ``from_name("ur10e_2f140")``.
         """
+        if name in URDF_ROBOTS and gripper is None:
+            return cls._from_robot_json(name, URDF_ROBOTS[name])
         if gripper is not None:
             arms = [robot for robot, shipped in ROBOTS.items() if shipped.gripper is None]
             _validate.known_name(name, arms, "robot arm (a gripper goes on a bare arm)")
             tools = sorted(s.gripper for s in ROBOTS.values() if s.folder == name and s.gripper is not None)
             _validate.known_name(gripper, tools, f"gripper for {name!r}")
             name = f"{name}_{gripper}"
-        shipped = ROBOTS[_validate.known_name(name, ROBOTS, "robot")]
+        shipped = ROBOTS[_validate.known_name(name, [*ROBOTS, *URDF_ROBOTS], "robot")]
         root = data_dir("robots") / shipped.folder
         return cls(root / shipped.urdf, root / "limits.json", shipped.tcp_frame, shipped.gripper)
+
+    @classmethod
+    def _from_robot_json(cls, name: str, path: Path) -> RobotModel:
+        """An arm of :data:`URDF_ROBOTS`: its ``robot.json`` names the package, the URDF and SRDF in it, the
+        TCP frame, the locked joints, the limits a URDF cannot hold and the home pose."""
+        from importlib import metadata
+
+        try:
+            spec = json.loads(path.read_text())
+            package = str(spec["package"])
+        except (OSError, KeyError, ValueError) as exc:
+            raise DataFileError(f"cannot read {path}: {exc}") from exc
+        try:
+            dist = metadata.distribution(package)
+        except metadata.PackageNotFoundError as exc:
+            raise DataFileError(
+                f"robot {name!r} loads its URDF from the {package!r} package: pip install 'ippo-ctrl[{name}]'"
+            ) from exc
+        srdf = spec.get("srdf")
+        return cls.from_urdf(
+            Path(str(dist.locate_file(spec["urdf"]))),
+            None if srdf is None else Path(str(dist.locate_file(srdf))),
+            spec["tcp_frame"],
+            acceleration=spec["acceleration"],
+            jerk=spec["jerk"],
+            locked_joints=spec.get("locked_joints"),
+            home=spec.get("home"),
+        )
 
     # -- input checks -------------------------------------------------------------------------------------
 

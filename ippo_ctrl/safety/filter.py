@@ -21,6 +21,7 @@ from itertools import compress
 from typing import NamedTuple
 
 import numpy as np
+import pinocchio as pin
 import qpsolvers
 
 from ippo_ctrl.exceptions import ConfigurationError
@@ -346,14 +347,20 @@ class SafetyFilter:
 
     def near_pairs(self, state: MotionState) -> tuple[float, NearSet]:
         """The pairs that get rows at the command ``state`` (with Jacobians at ``state.q``): those inside the
-        influence distance, widened for each moving obstacle by the distance it covers in
-        :meth:`protection_time`."""
-        collision, cfg = self.collision, self.config
+        influence distance, widened per pair by the distance the arm can close it in :meth:`protection_time`
+        (``CollisionModel.pair_speeds``: so that a pair the arm closes fast gets its rows while the damper can
+        still brake it; with ``decel_fraction`` 1/2 that distance is about what the damper needs at the pair's
+        own deceleration), and for each moving obstacle by the distance it covers in that time."""
+        collision, cfg, robot = self.collision, self.config, self.robot
+        protect_s = self.protection_time(state.qd)
+        pin.computeJointJacobians(robot.model, robot.data, state.q)
+        pin.updateFramePlacements(robot.model, robot.data)
+        arm_reach = collision.pair_speeds(state.qd) * protect_s if np.any(state.qd) else None
         reach = None
         if collision.obstacles_moving or cfg.approach_speed_m_s > 0:
             speed = np.sqrt(np.einsum("ij,ij->i", collision.obstacle_velocities, collision.obstacle_velocities))
-            reach = self.protection_time(state.qd) * np.maximum(speed, cfg.approach_speed_m_s)
-        return collision.near_set(state.q, cfg.influence_m, True, reach)
+            reach = protect_s * np.maximum(speed, cfg.approach_speed_m_s)
+        return collision.near_set(state.q, cfg.influence_m, True, reach, arm_reach, kinematics_done=True)
 
     def _row_layout(self, bounds: dict[str, tuple[int, int]]) -> RowLayout:
         """For the pairs of each kind at ``bounds`` (a NearSet's): per row, its label, the index of its
@@ -472,14 +479,18 @@ class SafetyFilter:
         limit and the table and self rows hard, each joint between rest and its brake velocity (steering never
         slows the stop nor turns a joint back); where that has no solution, the least miss of those rows
         (:func:`with_slack`), so that the brake goes no deeper into the table or the arm itself than its limits
-        force. The obstacle rows take no part: the arm comes to rest as fast as the smoother's brake allows and
-        never moves to flee, since a stop is what an obstacle inside its protective separation leaves (ISO/TS
-        15066: at rest before it can reach the arm). Status ``"ok"`` (``x_brake`` keeps those rows: the caller
+        force. Among static obstacles their rows join them (a brake from a one-step dead end of the QP steers
+        clear of a sphere as of the table); among moving ones they take no part: the arm comes to rest as fast
+        as the smoother's brake allows and never moves to flee, since a stop is what an obstacle inside its
+        protective separation leaves (ISO/TS 15066: at rest before it can reach the arm).
+        Status ``"ok"`` (``x_brake`` keeps those rows: the caller
         keeps its brake as it is), ``"limited"`` (``active`` ends with ``"slack"`` when a row was missed), or a
         failed status: the caller then brakes along ``x_brake`` itself.
         """
         st = self.stack(state)
         static = ~st.rows_of(obstacle.LABEL)
+        if not (self.collision.obstacles_moving or self.config.approach_speed_m_s > 0):
+            static[:] = True  # nothing moves: the obstacles' rows are distance rows like the table's
         if st.admits(x_brake, static):
             return FilterResult("ok", x_brake, st.nearest, (), 0.0, intrusion=st.intrusion)
         # Each joint between rest and its brake velocity: steering never slows the stop, nor turns a joint back.
@@ -496,7 +507,8 @@ class SafetyFilter:
             return FilterResult(sol.status, None, st.nearest, (), sol.solve_time_s, sol.message, st.intrusion)
         x = sol.x[: x_brake.shape[0]]
         missed = missed and float(np.max(qp.G @ x - qp.h)) > FEASIBILITY_TOL
-        active = tuple(a for a in st.active(x) if a != obstacle.LABEL) + (("slack",) if missed else ())
+        moving = not bool(static.all())
+        active = tuple(a for a in st.active(x) if a != obstacle.LABEL or not moving) + (("slack",) if missed else ())
         return FilterResult("limited", x, st.nearest, active, sol.solve_time_s, intrusion=st.intrusion)
 
     def filter(

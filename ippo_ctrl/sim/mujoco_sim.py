@@ -12,9 +12,9 @@ The model is built programmatically from the URDF (no hand-written MJCF to drift
   half-space below them, the table of :class:`ippo_ctrl.robot.CollisionModel`), and static obstacle spheres
   (mocap bodies; :meth:`MuJoCoSim.set_obstacles`);
 * contacts for the pairs Coal and PyBullet check and no others: every robot geom against every obstacle, the
-  robot's geoms but those of :data:`~ippo_ctrl.robot.collision.TABLE_EXEMPT_LINKS` against the table
-  (``contype``/``conaffinity`` bits), and the self pairs of
-  :data:`~ippo_ctrl.robot.collision.SELF_COLLISION_GROUPS` (explicit contact pairs). Neighbouring capsules,
+  robot's geoms but those of its ``collision_layout.table_exempt`` links against the table
+  (``contype``/``conaffinity`` bits), and the self pairs of ``collision_layout.self_pairs`` (explicit contact
+  pairs). Neighbouring capsules,
   which overlap at the joints by construction, are never paired. The URDF writes each capsule as a cylinder
   and two end spheres, whose union is the capsule Coal uses;
 * per joint a servo ``tau = kp (q_ref - q) + kv (qd_ref - qd)`` made of a MuJoCo position actuator (stiffness
@@ -54,7 +54,7 @@ import pinocchio as pin
 from ippo_ctrl.control import RobotState
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.hardware.mock import ServoResponse
-from ippo_ctrl.robot.collision import SELF_COLLISION_GROUPS, TABLE_EXEMPT_LINKS
+from ippo_ctrl.robot.geometry import CollisionLayout
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.scene.shapes import Sphere
 from ippo_ctrl.sim.pybullet_sim import Clearances, Contacts, SimError
@@ -174,25 +174,25 @@ def build_spec(
             act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
             act.forcerange = [-effort, effort]
             act.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
-    _add_world(spec, obstacle_radii)
+    _add_world(spec, robot.collision_layout, obstacle_radii)
     return spec
 
 
-def _add_world(spec: mujoco.MjSpec, obstacle_radii: Sequence[float]) -> None:
+def _add_world(spec: mujoco.MjSpec, layout: CollisionLayout, obstacle_radii: Sequence[float]) -> None:
     """The contact bits of the robot's geoms, the self pairs, the table and the obstacles (module docstring)."""
-    near, far = SELF_COLLISION_GROUPS
     by_link: dict[str, list[str]] = {}
     for body in spec.bodies:
         for k, geom in enumerate(body.geoms):
             if not geom.name:
                 geom.name = f"{body.name}_geom{k}"
-            geom.contype = _EXEMPT_BIT if body.name in TABLE_EXEMPT_LINKS else _TABLE_BIT
+            geom.contype = _EXEMPT_BIT if body.name in layout.table_exempt else _TABLE_BIT
             geom.conaffinity = 0
             by_link.setdefault(body.name, []).append(geom.name)
-    for a in (g for link in near for g in by_link.get(link, ())):
-        for b in (g for link in far for g in by_link.get(link, ())):
-            pair = spec.add_pair()
-            pair.name, pair.geomname1, pair.geomname2 = f"self:{a}:{b}", a, b
+    for link_a, link_b in layout.self_pairs:
+        for a in by_link.get(link_a, ()):
+            for b in by_link.get(link_b, ()):
+                pair = spec.add_pair()
+                pair.name, pair.geomname1, pair.geomname2 = f"self:{a}:{b}", a, b
     world = spec.worldbody
     table = world.add_geom()
     table.name, table.type, table.size = "table", mujoco.mjtGeom.mjGEOM_PLANE, [1.5, 1.5, 0.1]

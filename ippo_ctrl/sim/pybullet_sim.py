@@ -39,7 +39,6 @@ import pybullet as p
 
 from ippo_ctrl import _validate
 from ippo_ctrl.exceptions import ConfigurationError, IppoCtrlError
-from ippo_ctrl.robot.collision import SELF_COLLISION_GROUPS, TABLE_EXEMPT_LINKS
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.scene.shapes import Sphere
 
@@ -265,17 +264,16 @@ class PyBulletSim:
         self.target_marker: int = p.createMultiBody(0.0, -1, target_visual, [0.0, 0.0, -1.0], physicsClientId=cid)
 
         # Collision filters: the pairs Coal checks, no others.
-        self._table_exempt = frozenset(self.link_index[name] for name in TABLE_EXEMPT_LINKS if name in self.link_index)
+        layout = self.robot.collision_layout
+        self._table_exempt = frozenset(self.link_index[name] for name in layout.table_exempt if name in self.link_index)
         for link in self._table_exempt:
             p.setCollisionFilterPair(body, self.table, link, -1, 0, physicsClientId=cid)
         for link in self.link_index.values():
             p.setCollisionFilterPair(body, self.plane, link, -1, 0, physicsClientId=cid)
-        near, far = SELF_COLLISION_GROUPS
         links = sorted(self.link_index.items(), key=lambda item: item[1])
         for i, (name_a, a) in enumerate(links):
             for name_b, b in links[i + 1 :]:
-                keep = (name_a in near and name_b in far) or (name_a in far and name_b in near)
-                if not keep:
+                if not layout.checks_self(name_a, name_b):
                     p.setCollisionFilterPair(body, body, a, b, 0, physicsClientId=cid)
 
         self._obstacle_bodies: list[int] = []

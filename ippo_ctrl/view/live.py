@@ -4,7 +4,7 @@ A :class:`LiveView` is a :class:`~ippo_ctrl.hardware.events.LoopObserver`: ``Con
 ``LiveView(port=...)``) shows each run at :attr:`LiveView.url`, on every backend; the closed loop in simulation
 (:class:`~ippo_ctrl.sim.closed_loop.ClosedLoop`, ``ippo-ctrl demo --view``) feeds it through :meth:`LiveView.begin`,
 :meth:`LiveView.cycle` and :meth:`LiveView.end`, and ``ippo-ctrl replay run.mcap --view`` through
-:func:`replay_into`.
+:func:`ippo_ctrl.view.replay.replay_into`.
 
 **What it shows** (scene tree names in brackets; ``docs/view.md`` has a screenshot): the robot at its measured
 joint positions (``/robot``, grey) and at the command (``/ghost``, translucent blue), from the robot's URDF
@@ -45,9 +45,9 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from multiprocessing.connection import Connection, Listener
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -56,9 +56,6 @@ from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.hardware.events import LoopCycle, RunResult
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.scene.shapes import Sphere
-
-if TYPE_CHECKING:
-    from ippo_ctrl.view.replay import RecordedRun
 
 LOG = logging.getLogger("ippo_ctrl.view.live")
 #: In a loop's run the forwarding thread sends only in this share of a period after each cycle hands over.
@@ -438,56 +435,4 @@ class LiveView:
         return self.query(timeout_s)
 
 
-def replay_into(view: LiveView, runs: Sequence[RecordedRun], speed: float = 1.0) -> int:
-    """Play the recorded ``runs`` (:func:`ippo_ctrl.view.replay.read_record`) into ``view`` at their recorded
-    rate times ``speed``: the robot (measured and commanded), the target, the obstacles, the status. Returns
-    the frames published."""
-    if not speed > 0:
-        raise ConfigurationError(f"replay speed must be > 0. Got: {speed!r}")
-    published = 0
-    robots: dict[str, RobotModel] = {}
-    for run in runs:
-        n = run.cycles
-        if n == 0:
-            continue
-        name = str(run.info.get("robot", "ur5e"))
-        robot = robots.get(name) or robots.setdefault(name, RobotModel.from_name(name))
-        view.bind(robot)
-        targets, obstacles = run.scene_at()
-        controller = run.rows["/controller"]
-        measured, commanded = run.rows["/joint_states"], run.rows["/joint_command"]
-        rate = float(run.info.get("rate_hz") or 1.0 / float(run.info.get("dt_s") or 0.002))
-        every = max(1, round(rate / view.rate_hz))
-        started = time.perf_counter()
-        spheres: tuple[Sphere, ...] = ()
-        last: Any = None
-        for k in [*range(0, n - 1, every), n - 1]:  # the last cycle too: the view ends where the run ended
-            row = controller[k]
-            t_s = float(row["t_s"])
-            wait = started + t_s / speed - time.perf_counter()
-            if wait > 0:
-                time.sleep(wait)
-            if obstacles[k] is not last:
-                last = obstacles[k]
-                spheres = tuple(Sphere(o["center"], o["radius"]) for o in last)
-            target = targets[k].copy() if np.all(np.isfinite(targets[k])) else None
-            clearance = row["min_clearance_m"]
-            view.publish(
-                ViewFrame(
-                    t_s,
-                    np.asarray(measured[k]["position"], dtype=float),
-                    np.asarray(commanded[k]["position"], dtype=float),
-                    str(row["status"]),
-                    str(row["reason"]),
-                    tuple(row["active"]),
-                    math.inf if clearance is None else float(clearance),
-                    target,
-                    spheres,
-                )
-            )
-            published += 1
-        view.end(f"replayed run {run.index} ({run.kind})")
-    return published
-
-
-__all__ = ["START_TIMEOUT_S", "WINDOW_FRACTION", "LiveView", "ViewFrame", "replay_into"]
+__all__ = ["START_TIMEOUT_S", "WINDOW_FRACTION", "LiveView", "ViewFrame"]

@@ -15,7 +15,9 @@ from __future__ import annotations
 import json
 import math
 import os
+import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -27,6 +29,7 @@ from ippo_ctrl.exceptions import ConfigurationError
 if TYPE_CHECKING:
     from ippo_ctrl.scene.sampling import Scene
     from ippo_ctrl.sim.closed_loop import EpisodeResult
+    from ippo_ctrl.view.live import LiveView
 
 #: Fields whose ``null`` means "unknown or out of range" and reads back as ``inf``.
 INF_WHEN_NULL = ("min_clearance_m", "sim_obstacle_clearance_m", "sim_table_clearance_m")
@@ -262,3 +265,59 @@ def plot_record(path: str | os.PathLike[str], out: str | os.PathLike[str]) -> Pa
 
 
 __all__ = ["INF_WHEN_NULL", "RecordedRun", "episode_results", "plot_record", "read_record", "summary"]
+
+
+def replay_into(view: LiveView, runs: Sequence[RecordedRun], speed: float = 1.0) -> int:
+    """Play the recorded ``runs`` (:func:`read_record`) into ``view`` (a :class:`~ippo_ctrl.view.live.LiveView`) at
+    their recorded rate times ``speed``: the robot (measured and commanded), the target, the obstacles, the
+    status. Returns the frames published."""
+    from ippo_ctrl.robot.model import RobotModel
+    from ippo_ctrl.scene.shapes import Sphere
+    from ippo_ctrl.view import live
+
+    if not speed > 0:
+        raise ConfigurationError(f"replay speed must be > 0. Got: {speed!r}")
+    published = 0
+    robots: dict[str, RobotModel] = {}
+    for run in runs:
+        n = run.cycles
+        if n == 0:
+            continue
+        name = str(run.info.get("robot", "ur5e"))
+        robot = robots.get(name) or robots.setdefault(name, RobotModel.from_name(name))
+        view.bind(robot)
+        targets, obstacles = run.scene_at()
+        controller = run.rows["/controller"]
+        measured, commanded = run.rows["/joint_states"], run.rows["/joint_command"]
+        rate = float(run.info.get("rate_hz") or 1.0 / float(run.info.get("dt_s") or 0.002))
+        every = max(1, round(rate / view.rate_hz))
+        started = time.perf_counter()
+        spheres: tuple[Sphere, ...] = ()
+        last: Any = None
+        for k in [*range(0, n - 1, every), n - 1]:  # the last cycle too: the view ends where the run ended
+            row = controller[k]
+            t_s = float(row["t_s"])
+            wait = started + t_s / speed - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+            if obstacles[k] is not last:
+                last = obstacles[k]
+                spheres = tuple(Sphere(o["center"], o["radius"]) for o in last)
+            target = targets[k].copy() if np.all(np.isfinite(targets[k])) else None
+            clearance = row["min_clearance_m"]
+            view.publish(
+                live.ViewFrame(
+                    t_s,
+                    np.asarray(measured[k]["position"], dtype=float),
+                    np.asarray(commanded[k]["position"], dtype=float),
+                    str(row["status"]),
+                    str(row["reason"]),
+                    tuple(row["active"]),
+                    math.inf if clearance is None else float(clearance),
+                    target,
+                    spheres,
+                )
+            )
+            published += 1
+        view.end(f"replayed run {run.index} ({run.kind})")
+    return published

@@ -8,6 +8,7 @@ The file names the methods, tasks, seeds and step budgets; every combination is 
     tasks = ["reach", "obstacles"]         # see TASKS
     seeds = [0, 1, 2]
     budgets = [100000]                     # environment steps per run
+    method_budgets = { sac = [30000] }     # optional: other budgets for some methods
     eval_episodes = 100                    # the paper's protocol: >= 100 targets per threshold
 
     [ppo]                                  # TrainConfig fields for our PPO family (every preset)
@@ -114,14 +115,19 @@ class Grid:
     eval_episodes: int
     ppo: dict[str, Any]
     sb3: dict[str, Any]
+    method_budgets: dict[str, tuple[int, ...]] = field(default_factory=dict)
+
+    def budgets_of(self, method: str) -> tuple[int, ...]:
+        """The step budgets of one method: its ``method_budgets`` entry, else the grid's ``budgets``."""
+        return self.method_budgets.get(method, self.budgets)
 
     def runs(self) -> list[RunSpec]:
         """Every combination, seed by seed (all methods of seed 0 first), cheapest method first."""
         specs = [
             RunSpec(method, task, seed, budget, self.eval_episodes, self.ppo, self.sb3)
             for seed in self.seeds
-            for budget in self.budgets
             for method in self.methods
+            for budget in self.budgets_of(method)
             for task in self.tasks
         ]
         order = {s.run_id: i for i, s in enumerate(specs)}
@@ -156,7 +162,10 @@ def load_grid(path: str | Path) -> Grid:
         data = tomllib.loads(path.read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise ConfigurationError(f"cannot read the grid file {path}: {exc}") from exc
-    known = {"out", "figures", "methods", "tasks", "task_settings", "seeds", "budgets", "eval_episodes", "ppo", "sb3"}
+    known = {
+        *("out", "figures", "methods", "tasks", "task_settings", "seeds", "budgets", "method_budgets"),
+        *("eval_episodes", "ppo", "sb3"),
+    }
     unknown = set(data) - known
     if unknown:
         raise ConfigurationError(f"unknown grid keys {sorted(unknown)}. Expected some of: {', '.join(sorted(known))}")
@@ -177,6 +186,15 @@ def load_grid(path: str | Path) -> Grid:
     eval_episodes = data.get("eval_episodes", 100)
     if not isinstance(eval_episodes, int) or eval_episodes < 1:
         raise ConfigurationError(f"grid key 'eval_episodes' must be an integer >= 1. Got: {eval_episodes!r}")
+    per_method = data.get("method_budgets", {})
+    if not isinstance(per_method, dict):
+        raise ConfigurationError(
+            f"grid key 'method_budgets' must be a table of method = [budgets]. Got: {per_method!r}"
+        )
+    stray = set(per_method) - set(methods)
+    if stray:
+        raise ConfigurationError(f"[method_budgets] names methods not in 'methods': {', '.join(sorted(stray))}")
+    method_budgets = {m: _int_list(per_method, m, 1) for m in per_method}
     out = (path.parent / data.get("out", path.stem)).resolve()
     return Grid(
         path=path,
@@ -189,4 +207,5 @@ def load_grid(path: str | Path) -> Grid:
         eval_episodes=eval_episodes,
         ppo=dict(data.get("ppo", {})),
         sb3=dict(data.get("sb3", {})),
+        method_budgets=method_budgets,
     )

@@ -334,6 +334,18 @@ def standing_lines(entries: list[dict[str, Any]], ippo: dict[str, Any]) -> list[
     return lines
 
 
+def _span_h(runs: list[dict[str, Any]]) -> float | None:
+    """Hours from the first run's start to the last run's finish (sessions and pauses included)."""
+    import datetime as dt
+
+    try:
+        starts = [dt.datetime.strptime(r["started"], "%Y-%m-%dT%H:%M:%S%z") for r in runs]
+        ends = [dt.datetime.strptime(r["finished"], "%Y-%m-%dT%H:%M:%S%z") for r in runs]
+    except (KeyError, ValueError):
+        return None
+    return (max(ends) - min(starts)).total_seconds() / 3600
+
+
 def _setup_lines(data: dict[str, Any]) -> list[str]:
     """What every run shared: env, our trainer's settings, the baselines' settings, machine, CPU time."""
     runs = data.get("runs", [])
@@ -342,7 +354,13 @@ def _setup_lines(data: dict[str, Any]) -> list[str]:
     first = runs[0]
     envs = sorted({f"`{r['env_id']}` with `{json.dumps(r['env_kwargs'], sort_keys=True)}`" for r in runs})
     machines = sorted({r.get("machine", "?") for r in runs})
-    cpu_h = sum(r["train"]["wall_time_s"] for r in runs) / 3600
+    train_h = sum(r["train"]["wall_time_s"] for r in runs) / 3600
+    cpu = [r["train"]["cpu_time_s"] for r in runs if "cpu_time_s" in r["train"]]
+    cpu_text = (
+        f"; CPU time of training summed over the {len(cpu)} runs that record it {sum(cpu) / 3600:.1f} h" if cpu else ""
+    )
+    span = _span_h(runs)
+    span_text = f"; first start to last finish {span:.1f} h" if span is not None else ""
     return [
         "## Setup",
         "",
@@ -352,7 +370,7 @@ def _setup_lines(data: dict[str, Any]) -> list[str]:
         "only in their switches",
         f"- stable-baselines3 A2C, DDPG, SAC, TD3: `{json.dumps(first.get('sb3', {}), sort_keys=True)}`, otherwise "
         "the library's defaults (DDPG/TD3 with Gaussian exploration noise 0.1 of the action bound)",
-        f"- machine: {', '.join(machines)}; two runs at a time (one CPU each); training time summed over the runs "
-        f"{cpu_h:.1f} h",
+        f"- machine: {', '.join(machines)}; one CPU per run; training wall time summed over the runs "
+        f"{train_h:.1f} h{cpu_text}{span_text}",
         "",
     ]

@@ -5,6 +5,8 @@ temporary name, then renamed), so its presence means the run finished: the sweep
 killed before that starts again when the sweep resumes, from its last checkpoint: our trainer's
 (``train/checkpoint.pt``, every 50,000 steps here) or a baseline's (``train/checkpoint.json``, every 20,000
 steps). ``attempts.jsonl`` gets one line per start, so a resumed sweep can be checked for redone work.
+``train.wall_time_s`` sums every attempt (it is carried in the checkpoints); ``train.cpu_time_s`` is the process
+CPU time of the attempt that finished.
 """
 
 from __future__ import annotations
@@ -73,6 +75,7 @@ def run_one(spec: RunSpec, out: Path) -> dict[str, Any]:
     started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     with (folder / "attempts.jsonl").open("a") as f:
         f.write(json.dumps({"started": started, "pid": os.getpid(), "host": platform.node()}) + "\n")
+    cpu_start = time.process_time()
     if spec.method in OWN_METHODS:
         policy, train = _train_own(spec, folder)
     else:
@@ -81,6 +84,7 @@ def run_one(spec: RunSpec, out: Path) -> dict[str, Any]:
         policy, train = train_sb3(
             spec.method, spec.task.env_id, spec.task.env_kwargs, spec.budget, spec.seed, folder / "train", spec.sb3
         )
+    train["cpu_time_s"] = time.process_time() - cpu_start
     evaluation = evaluate(policy, EvalConfig(episodes=spec.eval_episodes))
     result = {
         **spec.to_dict(),

@@ -9,7 +9,9 @@ Resuming: a run whose ``result.json`` exists is finished and never redone; every
 the sweep at any point (Ctrl-C, SIGKILL, a crashed node) and start it again with the same file: finished runs
 stay, an interrupted run continues from its last checkpoint (our trainer's every 50,000 steps, a
 baseline's every 20,000).
-A run that raises is reported (``failures`` in the results) and the others go on.
+A run that raises, or whose worker dies, is started again (from its checkpoint) up to ``retries`` times; each
+error is kept under ``retried`` in the results. A run that fails every try is reported under ``failures``, and
+the others go on.
 
 Output, in the grid's ``out`` folder: ``runs/<run id>/`` per run, ``results.json`` (every finished run, the
 missing and failed ones, the per-(task, method, budget) summary over seeds) rewritten after every finished
@@ -35,7 +37,9 @@ def _load(path: Path) -> dict[str, Any]:
     return json.loads(path.read_text())
 
 
-def aggregate(grid: Grid, failures: dict[str, str] | None = None) -> dict[str, Any]:
+def aggregate(
+    grid: Grid, failures: dict[str, str] | None = None, retried: dict[str, list[str]] | None = None
+) -> dict[str, Any]:
     """Collect the finished runs of ``grid`` into ``<out>/results.json``; returns what it wrote."""
     from ippo_ctrl.training.experiments.report import summarize
 
@@ -53,6 +57,7 @@ def aggregate(grid: Grid, failures: dict[str, str] | None = None) -> dict[str, A
         "finished": len(runs),
         "missing": missing,
         "failures": dict(failures or {}),
+        "retried": dict(retried or {}),
         "summary": summarize(runs),
         "runs": runs,
     }
@@ -76,6 +81,7 @@ def run_sweep(
     address: str | None = None,
     num_cpus: int | None = None,
     progress: bool = True,
+    retries: int = 2,
 ) -> dict[str, Any]:
     """Run every unfinished cell of ``grid`` on Ray; returns the aggregate (also in ``results.json``)."""
     try:
@@ -84,10 +90,13 @@ def run_sweep(
         raise ConfigurationError("the sweep runs on Ray: pip install 'ippo-ctrl[sweep]'") from exc
     if num_cpus is not None and num_cpus < 1:
         raise ConfigurationError(f"num_cpus must be >= 1. Got: {num_cpus}")
+    if retries < 0:
+        raise ConfigurationError(f"retries must be >= 0. Got: {retries}")
     grid.out.mkdir(parents=True, exist_ok=True)
     todo = pending_runs(grid)
     total = len(grid.runs())
     failures: dict[str, str] = {}
+    retried: dict[str, list[str]] = {}
     if not todo:
         return aggregate(grid)
     bar = None
@@ -101,15 +110,21 @@ def run_sweep(
     ray.init(**init)
     try:
         task = ray.remote(num_cpus=1, max_retries=0)(_run_task)
-        refs = {task.remote(spec, str(grid.out)): spec.run_id for spec in todo}
+        refs = {task.remote(spec, str(grid.out)): spec for spec in todo}
         while refs:
             done, _ = ray.wait(list(refs), num_returns=1)
-            run_id = refs.pop(done[0])
+            spec = refs.pop(done[0])
+            run_id = spec.run_id
             try:
                 ray.get(done[0])
-            except Exception as exc:  # a failed run is reported; the others go on
-                failures[run_id] = f"{type(exc).__name__}: {exc}"
-            aggregate(grid, failures)
+            except Exception as exc:  # retried from its checkpoint, then reported; the others go on
+                errors = retried.setdefault(run_id, [])
+                errors.append(f"{type(exc).__name__}: {exc}")
+                if len(errors) <= retries:
+                    refs[task.remote(spec, str(grid.out))] = spec
+                    continue
+                failures[run_id] = errors[-1]
+            aggregate(grid, failures, retried)
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix_str(f"{run_id}{' FAILED' if run_id in failures else ''}")
@@ -117,4 +132,4 @@ def run_sweep(
         if bar is not None:
             bar.close()
         ray.shutdown()
-    return aggregate(grid, failures)
+    return aggregate(grid, failures, retried)
