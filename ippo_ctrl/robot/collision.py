@@ -186,6 +186,30 @@ class Distances(NamedTuple):
     pairs: tuple[PairInfo, ...]
 
 
+def _levers(robot: RobotModel) -> np.ndarray:
+    """Per capsule and joint velocity, the farthest the capsule's surface can be from that joint's origin [m]
+    (:meth:`CollisionModel.pair_speeds`): along the chain, the fixed distances between consecutive joint
+    origins from the joint to the capsule's own joint, plus the capsule's reach from its joint's origin; 0 for
+    a joint that does not move it."""
+    model = robot.model
+    data = model.createData()
+    pin.forwardKinematics(model, data, pin.neutral(model))
+    lever = np.zeros((len(robot.capsules), model.nv))
+    for c_index, capsule in enumerate(robot.capsules):
+        frame = model.frames[model.getFrameId(capsule.link)]  # its placement is relative to its joint
+        ends = [frame.placement.act(np.asarray(end, dtype=float)) for end in (capsule.a, capsule.b)]
+        reach = max(float(np.linalg.norm(e)) for e in ends) + capsule.radius
+        chain = [j for j in model.supports[frame.parentJoint] if j > 0]  # base to the capsule's joint
+        along = 0.0
+        for k in range(len(chain) - 1, -1, -1):  # from the capsule's joint back to the base
+            j = chain[k]
+            if k < len(chain) - 1:
+                nxt = chain[k + 1]
+                along += float(np.linalg.norm(data.oMi[nxt].translation - data.oMi[j].translation))
+            lever[c_index, model.idx_vs[j] : model.idx_vs[j] + model.nvs[j]] = along + reach
+    return lever
+
+
 def _capsule_object(robot: RobotModel, capsule: CapsuleGeometry) -> pin.GeometryObject:
     a, b = np.asarray(capsule.a, dtype=float), np.asarray(capsule.b, dtype=float)
     axis = b - a
@@ -287,11 +311,7 @@ class CollisionModel:
         self._pair_frame = np.array([frame_of(p.link) for p in pairs], dtype=int)
         self._pair_other_frame = np.array([frame_of(p.other_link) if p.other_link else -1 for p in pairs], dtype=int)
         self._pair_obstacle = np.array([p.obstacle for p in pairs], dtype=int)
-        # capsule_speed's points: both ends of every capsule, with their frame and radius
-        self._capsule_frame_list = [frame_of(c.link) for c in robot.capsules for _ in (0, 1)]
-        self._capsule_frames = np.array(self._capsule_frame_list, dtype=int)
-        self._capsule_ends = np.array([end for c in robot.capsules for end in (c.a, c.b)], dtype=float).reshape(-1, 3)
-        self._capsule_end_radius = np.array([c.radius for c in robot.capsules for _ in (0, 1)], dtype=float)
+        self._lever = _levers(robot)  # pair_speeds' table
         capsule_index = {c.name: i for i, c in enumerate(robot.capsules)}
         none = len(robot.capsules)
         self._pair_capsule = np.array([capsule_index[p.capsule] for p in pairs], dtype=int)
@@ -532,24 +552,14 @@ class CollisionModel:
         )
 
     def pair_speeds(self, qd: np.ndarray) -> np.ndarray:
-        """Per pair of :attr:`pairs`, a bound [m/s] on how fast joint velocity ``qd`` [rad/s] closes it: the
-        fastest surface point of its robot capsule (and, for a self pair, of the other capsule too), from the
-        joint Jacobians and frame placements in the robot's ``data`` (``computeJointJacobians`` and
-        ``updateFramePlacements`` at the configuration, as :meth:`near_set` with ``jacobians`` runs them).
-
-        A rigid body's point velocity is affine in the point, so its norm over a segment peaks at an end; a
-        point of the capsule's surface moves at most ``|omega| r`` faster than its segment's nearest point."""
-        data = self.robot.data
-        frames = [data.oMf[f] for f in self._capsule_frame_list]
-        rot = np.array([m.rotation for m in frames])
-        pos = np.array([m.translation for m in frames])
-        ends = np.einsum("kij,kj->ki", rot, self._capsule_ends) + pos  # (2k, 3) world points
-        weights = self.robot.frame_support[self._capsule_frames] * qd  # (2k, nv)
-        jac = data.J
-        linear, angular = weights @ jac[:3].T, weights @ jac[3:].T
-        speed = np.linalg.norm(linear + np.cross(angular, ends), axis=1)
-        speed += np.linalg.norm(angular, axis=1) * self._capsule_end_radius
-        per_capsule = np.append(speed.reshape(-1, 2).max(axis=1), 0.0)  # the last: no other capsule
+        """Per pair of :attr:`pairs`, a bound [m/s] on how fast joint velocity ``qd`` [rad/s] can close it,
+        whatever the configuration: the bound on its robot capsule's surface speed (and, for a self pair, the
+        other capsule's too). Joint ``i`` moves a point at most ``|qd_i| r_i`` fast, ``r_i`` the point's
+        distance from the joint's origin, which is at most the sum of the (fixed) distances from joint ``i``'s
+        origin along the chain to the capsule's joint, plus the capsule's farthest surface point from that
+        joint's origin; those sums are :attr:`_lever` (n capsules, nv), built once."""
+        per_capsule = np.zeros(self._lever.shape[0] + 1)  # the last: no other capsule
+        per_capsule[:-1] = self._lever @ np.abs(qd)
         return per_capsule[self._pair_capsule] + per_capsule[self._pair_other_capsule]
 
     def near_pairs(self, q: object, influence_m: float) -> tuple[float, list[NearPair]]:
