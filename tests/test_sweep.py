@@ -49,6 +49,17 @@ def test_grid_parses_and_orders_seed_by_seed_cheapest_first(tmp_path: Path) -> N
     assert spec.ppo == {"num_envs": 8, "rollout_steps": 64, "minibatch_size": 128}
 
 
+def test_a_method_can_have_budgets_of_its_own(tmp_path: Path) -> None:
+    extra = "\n[method_budgets]\nsac = [512]\n"
+    grid = load_grid(_grid_file(tmp_path, methods='["sac", "ppo"]', extra=extra))
+    assert [s.run_id for s in grid.runs()] == ["reach-ppo-s0-1024", "reach-sac-s0-512"]
+    assert grid.budgets_of("sac") == (512,) and grid.budgets_of("ppo") == (1024,)
+    with pytest.raises(ConfigurationError, match="not in 'methods'"):
+        load_grid(_grid_file(tmp_path, methods='["ppo"]', extra=extra))
+    with pytest.raises(ConfigurationError, match="'sac'"):
+        load_grid(_grid_file(tmp_path, methods='["sac"]', extra="\n[method_budgets]\nsac = [0]\n"))
+
+
 @pytest.mark.parametrize(
     ("text", "message"),
     [
@@ -177,6 +188,7 @@ def test_sweep_resumes_after_kill_without_redoing_finished_runs(tmp_path: Path) 
     assert results["finished"] == 2 and results["missing"] == [] and results["failures"] == {}
     for run in results["runs"]:
         assert run["train"]["steps"] >= 1024
+        assert 0 < run["train"]["cpu_time_s"]  # the finishing attempt's process CPU time
         assert run["curve"] and run["curve"][-1]["step"] >= 1024  # learning curves from both trainers
         assert len(run["eval"]["thresholds"]) == 20 and run["eval"]["episodes"] == 2
     # a third start has nothing to do and says so
@@ -187,6 +199,21 @@ def test_sweep_resumes_after_kill_without_redoing_finished_runs(tmp_path: Path) 
         timeout=60,
     )
     assert "2 finished, 0 to run" in again.stdout
+
+
+def test_a_run_that_fails_is_retried_and_each_error_recorded(tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    pytest.importorskip("stable_baselines3")
+    grid_path = _grid_file(tmp_path, methods='["a2c"]', extra="\n[sb3]\nno_such_setting = 1\n")
+    cmd = [sys.executable, "-m", "ippo_ctrl.cli", "sweep", str(grid_path), "--num-cpus", "1", "--no-progress"]
+    done = subprocess.run([*cmd, "--retries", "1"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 1, done.stdout + done.stderr
+    results = json.loads((tmp_path / "out" / "results.json").read_text())
+    errors = results["retried"]["reach-a2c-s0-1024"]
+    assert len(errors) == 2 and all("no_such_setting" in e for e in errors)  # the first try and one retry
+    assert results["failures"]["reach-a2c-s0-1024"] == errors[-1]
+    attempts = (tmp_path / "out" / "runs" / "reach-a2c-s0-1024" / "attempts.jsonl").read_text().splitlines()
+    assert len(attempts) == 2
 
 
 def test_a_baseline_continues_from_its_checkpoint(tmp_path: Path) -> None:
