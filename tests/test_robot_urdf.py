@@ -235,3 +235,28 @@ def test_the_collision_model_of_any_arm_keeps_the_table_pairs_of_its_moving_link
     model = CollisionModel(panda)
     table_links = {p.link for p in model.pairs if p.kind == "table"}
     assert table_links == {c.link for c in panda.capsules} - set(PANDA_TABLE_EXEMPT)
+
+
+def test_pybullet_loads_the_panda_s_urdf_and_agrees_with_pinocchio(panda: RobotModel) -> None:
+    pb = pytest.importorskip("pybullet")
+    cid = pb.connect(pb.DIRECT)
+    try:
+        body = pb.loadURDF(str(panda.urdf_path), useFixedBase=True, physicsClientId=cid)
+        infos = [
+            pb.getJointInfo(body, i, physicsClientId=cid) for i in range(pb.getNumJoints(body, physicsClientId=cid))
+        ]
+        joint = {info[1].decode(): info[0] for info in infos}
+        link = {info[12].decode(): info[0] for info in infos}
+        rng = np.random.default_rng(47)
+        worst = 0.0
+        for _ in range(200):
+            q = rng.uniform(panda.limits.lower, panda.limits.upper)
+            for name, value in zip(panda.joint_names, q, strict=True):
+                pb.resetJointState(body, joint[name], value, physicsClientId=cid)
+            for finger in ("panda_finger_joint1", "panda_finger_joint2"):  # as RobotModel locks them
+                pb.resetJointState(body, joint[finger], 0.04, physicsClientId=cid)
+            state = pb.getLinkState(body, link["panda_hand_tcp"], computeForwardKinematics=True, physicsClientId=cid)
+            worst = max(worst, float(np.linalg.norm(np.array(state[4]) - panda.tcp_position(q))))
+    finally:
+        pb.disconnect(cid)
+    assert worst < 1e-6
