@@ -188,7 +188,7 @@ def test_sweep_resumes_after_kill_without_redoing_finished_runs(tmp_path: Path) 
     assert results["finished"] == 2 and results["missing"] == [] and results["failures"] == {}
     for run in results["runs"]:
         assert run["train"]["steps"] >= 1024
-        assert 0 < run["train"]["cpu_time_s"]  # the finishing attempt's process CPU time
+        assert run["train"]["cpu_time_s"] > 0  # the finishing attempt's process CPU time
         assert run["curve"] and run["curve"][-1]["step"] >= 1024  # learning curves from both trainers
         assert len(run["eval"]["thresholds"]) == 20 and run["eval"]["episodes"] == 2
     # a third start has nothing to do and says so
