@@ -57,15 +57,14 @@ def test_the_page_shows_the_scene_and_set_target_reaches_the_controller(tmp_path
     with LiveView(port=18500) as view, MockBackend(START_Q) as backend:
         loop = ControlLoop(controller, backend, config=config, view=view)
         runner = threading.Thread(
-            target=lambda: loop.run(duration_s=120.0, until=lambda cycle: stop.is_set()), daemon=True
+            target=lambda: loop.run(duration_s=600.0, until=lambda cycle: stop.is_set()), daemon=True
         )
         runner.start()
         try:
             with HeadlessPage(view.url, size=(1024, 720), nice=0) as page:  # a test of the view, not of timing
                 page.wait_for_text("Connected", "status", timeout_s=180.0)
                 _close_notifications(page)
-                _open_scene_tree(page)
-                text = page.wait_for_text(*SCENE_NODES, "active constraints", "min clearance", timeout_s=120.0)
+                text = _wait_for_scene(page)
                 assert "status" in text
                 assert page.canvas_ready()
                 state = view.query()
@@ -109,12 +108,18 @@ def _toggle_settings(page: HeadlessPage) -> None:
     )
 
 
-def _open_scene_tree(page: HeadlessPage) -> None:
-    """Open viser's settings, which hold the scene tree (the panel shows the GUI otherwise)."""
-    end = time.monotonic() + 60.0
+def _wait_for_scene(page: HeadlessPage, timeout_s: float = 240.0) -> str:
+    """Open viser's settings, which hold the scene tree (the panel shows the GUI otherwise), until the page
+    shows every one of :data:`SCENE_NODES` and the status text; a busy page may drop the settings view or fill
+    the tree late, so it is opened again whenever it is gone. Returns the page's text."""
+    end = time.monotonic() + timeout_s
+    text = ""
     while time.monotonic() < end:
-        if "Scene tree" in page.wait_for_text("Connected"):
-            return
-        _toggle_settings(page)
+        text = page.wait_for_text("Connected", timeout_s=60.0)
+        if all(n in text for n in SCENE_NODES) and "active constraints" in text and "min clearance" in text:
+            return text
+        if "Scene tree" not in text:
+            _toggle_settings(page)
         time.sleep(1.0)
-    raise AssertionError(f"no scene tree in the page: {page.text()[:1000]!r}")
+    missing = [n for n in SCENE_NODES if n not in text]
+    raise AssertionError(f"the page did not show {missing} within {timeout_s} s; it shows: {text[:1500]!r}")
