@@ -192,21 +192,18 @@ def _levers(robot: RobotModel) -> np.ndarray:
     origins from the joint to the capsule's own joint, plus the capsule's reach from its joint's origin; 0 for
     a joint that does not move it."""
     model = robot.model
-    data = model.createData()
-    pin.forwardKinematics(model, data, pin.neutral(model))
     lever = np.zeros((len(robot.capsules), model.nv))
     for c_index, capsule in enumerate(robot.capsules):
         frame = model.frames[model.getFrameId(capsule.link)]  # its placement is relative to its joint
         ends = [frame.placement.act(np.asarray(end, dtype=float)) for end in (capsule.a, capsule.b)]
-        reach = max(float(np.linalg.norm(e)) for e in ends) + capsule.radius
+        along = max(float(np.linalg.norm(e)) for e in ends) + capsule.radius
         chain = [j for j in model.supports[frame.parentJoint] if j > 0]  # base to the capsule's joint
-        along = 0.0
-        for k in range(len(chain) - 1, -1, -1):  # from the capsule's joint back to the base
-            j = chain[k]
-            if k < len(chain) - 1:
-                nxt = chain[k + 1]
-                along += float(np.linalg.norm(data.oMi[nxt].translation - data.oMi[j].translation))
-            lever[c_index, model.idx_vs[j] : model.idx_vs[j] + model.nvs[j]] = along + reach
+        child = None
+        for j in reversed(chain):  # from the capsule's joint back to the base
+            if child is not None:  # a joint's origin lies fixed in its parent's body: this far from the parent's
+                along += float(np.linalg.norm(model.jointPlacements[child].translation))
+            lever[c_index, model.idx_vs[j] : model.idx_vs[j] + model.nvs[j]] = along
+            child = j
     return lever
 
 
@@ -259,6 +256,7 @@ class CollisionModel:
         self.table = table
         self.self_collision = self_collision
         self._obstacles: tuple[Sphere, ...] = ()
+        self._lever = _levers(robot)  # pair_speeds' table: it depends on the robot alone
         self._build(tuple(obstacles))
 
     # -- construction -----------------------------------------------------------------------------------------
@@ -311,7 +309,6 @@ class CollisionModel:
         self._pair_frame = np.array([frame_of(p.link) for p in pairs], dtype=int)
         self._pair_other_frame = np.array([frame_of(p.other_link) if p.other_link else -1 for p in pairs], dtype=int)
         self._pair_obstacle = np.array([p.obstacle for p in pairs], dtype=int)
-        self._lever = _levers(robot)  # pair_speeds' table
         capsule_index = {c.name: i for i, c in enumerate(robot.capsules)}
         none = len(robot.capsules)
         self._pair_capsule = np.array([capsule_index[p.capsule] for p in pairs], dtype=int)
@@ -473,23 +470,20 @@ class CollisionModel:
         jacobians: bool = False,
         obstacle_reach_m: np.ndarray | None = None,
         pair_reach_m: np.ndarray | None = None,
-        kinematics_done: bool = False,
     ) -> tuple[float, NearSet]:
         """The smallest signed distance [m] over all pairs and every pair closer than ``influence_m`` [m].
 
         Runs forward kinematics at ``q`` [rad] into the robot's ``data``; with ``jacobians`` it runs
         ``computeJointJacobians`` and ``updateFramePlacements`` instead, so that frame Jacobians can be read
-        at ``q`` afterwards (what the safety filter needs next); ``kinematics_done``: the caller has just run
-        those at ``q``. ``obstacle_reach_m`` (n_obstacles,) widens the influence distance of each obstacle's
-        pairs by that much [m] (a moving obstacle's); ``pair_reach_m`` (one per pair of :attr:`pairs`) widens
-        each pair's by its own amount [m] (:meth:`pair_speeds` times a time: how far the arm closes it).
+        at ``q`` afterwards (what the safety filter needs next). ``obstacle_reach_m`` (n_obstacles,) widens
+        the influence distance of each obstacle's pairs by that much [m] (a moving obstacle's);
+        ``pair_reach_m`` (one per pair of :attr:`pairs`) widens each pair's by its own amount [m]
+        (:meth:`pair_speeds` times a time: how far the arm closes it).
         Returns ``(inf, empty)`` without pairs.
         """
         q = self.robot.check_q(q)
         model, data, gm = self.robot.model, self.robot.data, self.geometry_model
-        if kinematics_done:
-            pass
-        elif jacobians:
+        if jacobians:
             pin.computeJointJacobians(model, data, q)
             pin.updateFramePlacements(model, data)
         else:

@@ -21,7 +21,6 @@ from itertools import compress
 from typing import NamedTuple
 
 import numpy as np
-import pinocchio as pin
 import qpsolvers
 
 from ippo_ctrl.exceptions import ConfigurationError
@@ -351,16 +350,14 @@ class SafetyFilter:
         (``CollisionModel.pair_speeds``: so that a pair the arm closes fast gets its rows while the damper can
         still brake it; with ``decel_fraction`` 1/2 that distance is about what the damper needs at the pair's
         own deceleration), and for each moving obstacle by the distance it covers in that time."""
-        collision, cfg, robot = self.collision, self.config, self.robot
+        collision, cfg = self.collision, self.config
         protect_s = self.protection_time(state.qd)
-        pin.computeJointJacobians(robot.model, robot.data, state.q)
-        pin.updateFramePlacements(robot.model, robot.data)
         arm_reach = collision.pair_speeds(state.qd) * protect_s if np.any(state.qd) else None
         reach = None
         if collision.obstacles_moving or cfg.approach_speed_m_s > 0:
             speed = np.sqrt(np.einsum("ij,ij->i", collision.obstacle_velocities, collision.obstacle_velocities))
             reach = protect_s * np.maximum(speed, cfg.approach_speed_m_s)
-        return collision.near_set(state.q, cfg.influence_m, True, reach, arm_reach, kinematics_done=True)
+        return collision.near_set(state.q, cfg.influence_m, True, reach, arm_reach)
 
     def _row_layout(self, bounds: dict[str, tuple[int, int]]) -> RowLayout:
         """For the pairs of each kind at ``bounds`` (a NearSet's): per row, its label, the index of its
