@@ -9,12 +9,13 @@ A :class:`LiveView` is a :class:`~ippo_ctrl.hardware.events.LoopObserver`: ``Con
 **What it shows** (scene tree names in brackets; ``docs/view.md`` has a screenshot): the robot at its measured
 joint positions (``/robot``, grey) and at the command (``/ghost``, translucent blue), from the robot's URDF
 (:mod:`ippo_ctrl.view.live_scene` says how); the target (``/target``, a red sphere in transform controls, with
-axes when the controller has an orientation for it); every obstacle sphere (``/obstacles/<i>``, orange, each in
-transform controls), moving ones moving; the smallest clearance as the segment between the witness points of
-the nearest pair at the measured joints (``/clearance``, computed with the core's own distance code), green at
-:data:`~ippo_ctrl.view.live_scene.GREEN_MARGIN_M` or more beyond that pair's clearance, through yellow, red at
-the clearance or inside it; the TCP's trail (``/trail``); and a text panel with the controller's status, its
-reason, the active constraints, the smallest clearance and the time.
+axes when the controller has an orientation for it); every obstacle (``/obstacles/<i>``, orange, each in
+transform controls: spheres, boxes, capsules, cylinders and convex meshes drawn as themselves, a half-space as a
+translucent square on its boundary plane), moving ones moving; the smallest clearance as the segment between the
+witness points of the nearest pair at the measured joints (``/clearance``, computed with the core's own distance
+code), green at :data:`~ippo_ctrl.view.live_scene.GREEN_MARGIN_M` or more beyond that pair's clearance, through
+yellow, red at the clearance or inside it; the TCP's trail (``/trail``); and a text panel with the controller's
+status, its reason, the active constraints, the smallest clearance and the time.
 
 **Threading.** The loop's thread pays one thing per cycle (:meth:`LiveView.on_cycle`): it applies an edit from
 the browser if one is waiting (``Controller.set_target`` / ``set_obstacles``, the public API, on the loop's own
@@ -55,7 +56,7 @@ from ippo_ctrl.control import Controller, JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.hardware.events import LoopCycle, RunResult
 from ippo_ctrl.robot.model import RobotModel
-from ippo_ctrl.scene.shapes import Sphere
+from ippo_ctrl.scene.shapes import Obstacle
 
 LOG = logging.getLogger("ippo_ctrl.view.live")
 #: In a loop's run the forwarding thread sends only in this share of a period after each cycle hands over.
@@ -76,7 +77,7 @@ class ViewFrame(NamedTuple):
         active: ``diagnostics.active``, the binding constraints.
         min_clearance_m: ``diagnostics.min_clearance_m`` [m] (``inf``: unknown).
         target: The target [m], shape (3,), or ``None``.
-        obstacles: The obstacle spheres in force.
+        obstacles: The obstacles in force (any shape of :mod:`ippo_ctrl.scene.shapes`).
         orientation: The target's orientation as a quaternion (w, x, y, z), or ``None`` (a position target).
     """
 
@@ -88,7 +89,7 @@ class ViewFrame(NamedTuple):
     active: tuple[str, ...]
     min_clearance_m: float
     target: np.ndarray | None
-    obstacles: tuple[Sphere, ...]
+    obstacles: tuple[Obstacle, ...]
     orientation: np.ndarray | None = None
 
 
@@ -250,7 +251,8 @@ class LiveView:
         self._ask(target=_point(xyz, "LiveView.set_target"))
 
     def move_obstacle(self, index: int, center: Iterable[float]) -> None:
-        """Move obstacle ``index`` to ``center`` [m] as a drag would (its velocity becomes zero)."""
+        """Move obstacle ``index``'s ``center`` to ``center`` [m] as a drag would: it keeps its shape, size and
+        orientation (a half-space's boundary plane passes through ``center``), and its velocity becomes zero."""
         self._ask(obstacle=(int(index), _point(center, "LiveView.move_obstacle")))
 
     def apply_edits(self, controller: Controller) -> bool:
@@ -268,8 +270,10 @@ class LiveView:
         if not edits.obstacles:
             return False
         current = controller.collision.obstacles
+        still = np.zeros(3)
         moved = tuple(
-            Sphere(edits.obstacles[i], o.radius) if i in edits.obstacles else o for i, o in enumerate(current)
+            o.moved_to(edits.obstacles[i]).with_velocity(still) if i in edits.obstacles else o
+            for i, o in enumerate(current)
         )
         controller.set_obstacles(moved)
         return True

@@ -7,6 +7,13 @@ viser, and then draws the latest
 :class:`~ippo_ctrl.view.live.ViewFrame` it has received, about ``rate_hz`` times a second. What is dragged in the
 browser goes back as ``("target", xyz)`` and ``("obstacle", index, xyz)``.
 
+**The obstacles** are drawn by shape (:func:`add_obstacle_node`): a sphere as an icosphere, a box as a box,
+capsules and cylinders as triangle meshes (``trimesh.creation``, which yourdfpy brings), a convex mesh as its
+hull's triangles, and a half-space as a translucent square of :data:`HALF_SPACE_SIDE_M` on its boundary
+plane, centred on the plane's point nearest the base. Each is placed from its ``center`` and ``rotation``; a
+frame whose obstacles differ from the last only in their poses moves the nodes, any other change rebuilds the
+nodes that changed (:func:`draw_key`).
+
 **The robot** is the URDF's visual geometry, loaded by ``yourdfpy`` as :class:`viser.extras.ViserUrdf` loads it,
 with each link placed directly from Pinocchio's forward kinematics of the controller's own model (one pose a
 link instead of yourdfpy's scene-graph update). **The clearance segment** comes from the core's own distance
@@ -31,14 +38,14 @@ import threading
 import time
 from collections.abc import Mapping, Sequence
 from multiprocessing.connection import Client, Connection
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pinocchio as pin
 
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import RobotModel
-from ippo_ctrl.scene.shapes import HalfSpace, Sphere
+from ippo_ctrl.scene.shapes import Box, Capsule, ConvexMesh, Cylinder, HalfSpace, Obstacle, Sphere
 
 LOG = logging.getLogger("ippo_ctrl.view.live_scene")
 #: The scene process's niceness (added to the parent's): the control loop's process comes first.
@@ -53,7 +60,15 @@ GHOST_COLOR = (60, 150, 255)
 GHOST_OPACITY = 0.4
 TARGET_COLOR = (220, 30, 30)
 OBSTACLE_COLOR = (255, 140, 0)
+OBSTACLE_OPACITY = 0.9
 TRAIL_COLOR = (40, 90, 200)
+#: Edge of the square that shows a half-space's boundary plane [m], and the square's opacity.
+HALF_SPACE_SIDE_M = 2.0
+HALF_SPACE_OPACITY = 0.3
+#: Sections around the axis of a drawn capsule or cylinder, and rings in each of a capsule's caps.
+ROUND_SECTIONS = 32
+CAP_RINGS = 8
+_Z = np.array([0.0, 0.0, 1.0])
 
 
 def clearance_color(margin_m: float) -> tuple[int, int, int]:
@@ -68,6 +83,88 @@ def clearance_color(margin_m: float) -> tuple[int, int, int]:
 def _wxyz(rotation: np.ndarray) -> np.ndarray:
     q = pin.Quaternion(rotation)
     return np.array([q.w, q.x, q.y, q.z])
+
+
+def obstacle_pose(obstacle: Obstacle) -> tuple[np.ndarray, np.ndarray]:
+    """Where an obstacle's node goes: its position [m] and its orientation as a quaternion (w, x, y, z); a
+    half-space's square lies in its boundary plane, at the plane's point nearest the origin, its z axis along
+    the normal."""
+    if isinstance(obstacle, HalfSpace):
+        q = pin.Quaternion.FromTwoVectors(_Z, obstacle.normal)
+        return obstacle.center.copy(), np.array([q.w, q.x, q.y, q.z])
+    return obstacle.center.copy(), _wxyz(obstacle.rotation)
+
+
+def draw_key(obstacle: Obstacle) -> tuple:
+    """What an obstacle's drawn node depends on besides its pose: its ``geometry_key``, except for a convex
+    mesh (its hull's corners and triangles: its ``geometry_key`` names its vertex array, which each frame's
+    copy from the view's process holds anew) and a half-space (always the same square, placed by
+    :func:`obstacle_pose`)."""
+    if isinstance(obstacle, ConvexMesh):
+        return ("mesh", obstacle.vertices.tobytes(), obstacle.faces.tobytes())
+    if isinstance(obstacle, HalfSpace):
+        return ("halfspace",)
+    return obstacle.geometry_key
+
+
+def obstacle_mesh(obstacle: Capsule | Cylinder | ConvexMesh | HalfSpace) -> tuple[np.ndarray, np.ndarray]:
+    """The triangles that draw a capsule, cylinder, convex mesh or half-space in its own frame: vertices [m]
+    (n, 3) and faces (m, 3), outward by the right-hand rule."""
+    import trimesh.creation
+
+    if isinstance(obstacle, Capsule):
+        mesh = trimesh.creation.capsule(
+            height=obstacle.length, radius=obstacle.radius, count=[ROUND_SECTIONS, 2 * CAP_RINGS]
+        )
+        return np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    if isinstance(obstacle, Cylinder):
+        mesh = trimesh.creation.cylinder(radius=obstacle.radius, height=obstacle.length, sections=ROUND_SECTIONS)
+        return np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    if isinstance(obstacle, ConvexMesh):
+        return np.asarray(obstacle.vertices), np.asarray(obstacle.faces)
+    half = HALF_SPACE_SIDE_M / 2
+    corners = np.array([[-half, -half, 0.0], [half, -half, 0.0], [half, half, 0.0], [-half, half, 0.0]])
+    return corners, np.array([[0, 1, 2], [0, 2, 3]])
+
+
+def add_obstacle_node(scene: Any, name: str, obstacle: Obstacle, **pose: Any) -> Any:
+    """Add the node that draws ``obstacle`` as ``name`` to viser's ``scene`` (see the module docs) and return
+    its handle; ``pose`` (``position``, ``wxyz``) places it."""
+    if isinstance(obstacle, Sphere):
+        return scene.add_icosphere(name, radius=obstacle.radius, color=OBSTACLE_COLOR, opacity=OBSTACLE_OPACITY, **pose)
+    if isinstance(obstacle, Box):
+        return scene.add_box(
+            name, color=OBSTACLE_COLOR, dimensions=tuple(obstacle.size.tolist()), opacity=OBSTACLE_OPACITY, **pose
+        )
+    vertices, faces = obstacle_mesh(obstacle)
+    if isinstance(obstacle, HalfSpace):
+        return scene.add_mesh_simple(
+            name, vertices, faces, color=OBSTACLE_COLOR, opacity=HALF_SPACE_OPACITY, side="double", **pose
+        )
+    return scene.add_mesh_simple(
+        name,
+        vertices,
+        faces,
+        color=OBSTACLE_COLOR,
+        opacity=OBSTACLE_OPACITY,
+        flat_shading=isinstance(obstacle, ConvexMesh),
+        **pose,
+    )
+
+
+def control_scale(obstacle: Obstacle) -> float:
+    """The size of an obstacle's transform controls [m]: their arrows reach out of the shape (0.08 m at the
+    least, 0.6 m at the most)."""
+    return min(max(0.08, 1.5 * obstacle.bounding_radius), 0.6)
+
+
+class ObstacleNode(NamedTuple):
+    """The nodes of one drawn obstacle: ``holder`` (transform controls, or the shape's own node without
+    controls) takes the position, ``shape`` the orientation; ``key`` is the obstacle's :func:`draw_key`."""
+
+    holder: Any
+    shape: Any
+    key: tuple
 
 
 def _quiet(quiet: bool) -> contextlib.AbstractContextManager[Any]:
@@ -145,7 +242,8 @@ class LiveScene:
         self.clearances: dict[str, float] = {"obstacle": 0.0, "table": 0.0, "self": 0.0}
         self.trail: collections.deque[np.ndarray] = collections.deque(maxlen=max(2, round(trail_s * rate_hz)))
         self.nodes: dict[str, Any] = {}
-        self.obstacle_nodes: list[tuple[Any, float]] = []
+        self.obstacle_nodes: list[ObstacleNode] = []
+        self.shown: tuple[Obstacle, ...] = ()
         self.dragging: set[str] = set()
         self.last_target: np.ndarray | None = None
         self.witness: tuple[float, str, str, str, float] | None = None
@@ -178,6 +276,7 @@ class LiveScene:
         for node in self.nodes.values():
             node.remove()
         self.obstacle_nodes = []
+        self.shown = ()
         self.trail.clear()
         self.robot = robot
         self.collision = CollisionModel(robot, table=table)
@@ -238,8 +337,9 @@ class LiveScene:
                 measured.draw(frame.q)
                 ghost.draw(frame.q_command)
                 self._draw_target(frame)
-                self._draw_obstacles(frame.obstacles)
-                self._draw_clearance(frame)
+                obstacles = self._steady(frame.obstacles)
+                self._draw_obstacles(obstacles)
+                self._draw_clearance(frame.q, obstacles)
                 self._draw_trail(frame.q)
                 self._draw_text(frame)
             self.frames += 1
@@ -267,37 +367,57 @@ class LiveScene:
         elif axes.visible:
             axes.visible = False
 
-    def _draw_obstacles(self, obstacles: Sequence[Sphere]) -> None:
-        scene = self.server.scene
-        nodes = self.obstacle_nodes
-        if len(nodes) != len(obstacles) or any(r != o.radius for (_, r), o in zip(nodes, obstacles, strict=False)):
-            for holder, _ in nodes:
-                holder.remove()
-            nodes.clear()
-            for i, o in enumerate(obstacles):
-                name = f"/obstacles/{i}"
-                if self.controls:
-                    holder = scene.add_transform_controls(
-                        name, scale=max(0.08, 3.0 * o.radius), disable_rotations=True, position=o.center
-                    )
-                    holder.on_update(self._dragged("obstacle", i))
-                    scene.add_icosphere(f"{name}/sphere", radius=o.radius, color=OBSTACLE_COLOR, opacity=0.9)
-                else:
-                    holder = scene.add_icosphere(
-                        name, radius=o.radius, color=OBSTACLE_COLOR, opacity=0.9, position=o.center
-                    )
-                nodes.append((holder, o.radius))
-            return
-        for i, ((holder, _), o) in enumerate(zip(nodes, obstacles, strict=True)):
-            if f"obstacle{i}" not in self.dragging and not np.array_equal(holder.position, o.center):
-                holder.position = o.center
+    def _steady(self, obstacles: Sequence[Obstacle]) -> tuple[Obstacle, ...]:
+        """``obstacles``, each convex mesh with the same hull as the last frame's there replaced by that one
+        moved to its pose: it then keeps its ``geometry_key``, and the scene's collision model only moves it."""
+        shown = self.shown
+        out = tuple(obstacles)
+        if any(isinstance(o, ConvexMesh) for o in out):
+            out = tuple(_same_hull(o, shown[i] if i < len(shown) else None) for i, o in enumerate(out))
+        self.shown = out
+        return out
 
-    def _draw_clearance(self, frame: Any) -> None:
+    def _draw_obstacles(self, obstacles: Sequence[Obstacle]) -> None:
+        nodes = self.obstacle_nodes
+        while len(nodes) > len(obstacles):
+            nodes.pop().holder.remove()
+        for i, o in enumerate(obstacles):
+            key = draw_key(o)
+            if i == len(nodes):
+                nodes.append(self._add_obstacle(i, o, key))
+                continue
+            node = nodes[i]
+            if node.key != key:
+                node.holder.remove()
+                nodes[i] = self._add_obstacle(i, o, key)
+                continue
+            position, wxyz = obstacle_pose(o)
+            if f"obstacle{i}" not in self.dragging and not np.array_equal(node.holder.position, position):
+                node.holder.position = position
+            if not np.array_equal(node.shape.wxyz, wxyz):
+                node.shape.wxyz = wxyz
+
+    def _add_obstacle(self, index: int, obstacle: Obstacle, key: tuple) -> ObstacleNode:
+        """The nodes of obstacle ``index``: its shape, in transform controls with :attr:`controls`."""
+        scene = self.server.scene
+        name = f"/obstacles/{index}"
+        position, wxyz = obstacle_pose(obstacle)
+        if not self.controls:
+            shape = add_obstacle_node(scene, name, obstacle, position=position, wxyz=wxyz)
+            return ObstacleNode(shape, shape, key)
+        holder = scene.add_transform_controls(
+            name, scale=control_scale(obstacle), disable_rotations=True, position=position
+        )
+        holder.on_update(self._dragged("obstacle", index))
+        shape = add_obstacle_node(scene, f"{name}/shape", obstacle, wxyz=wxyz)
+        return ObstacleNode(holder, shape, key)
+
+    def _draw_clearance(self, q: np.ndarray, obstacles: tuple[Obstacle, ...]) -> None:
         node = self.nodes["clearance"]
         collision = self.collision
-        if collision.obstacles is not frame.obstacles:
-            collision.set_obstacles(frame.obstacles)
-        _, pairs = collision.near_pairs(frame.q, WITNESS_RANGE_M)
+        if collision.obstacles is not obstacles:
+            collision.set_obstacles(obstacles)
+        _, pairs = collision.near_pairs(q, WITNESS_RANGE_M)
         if not pairs:
             self.witness = None
             node.visible = False
@@ -369,6 +489,18 @@ class LiveScene:
             "trail_points": len(self.trail),
             "witness": self.witness,
         }
+
+
+def _same_hull(obstacle: Obstacle, last: Obstacle | None) -> Obstacle:
+    """``last`` moved to ``obstacle``'s pose and velocity when both are convex meshes with the same hull, else
+    ``obstacle``."""
+    if not (isinstance(obstacle, ConvexMesh) and isinstance(last, ConvexMesh)):
+        return obstacle
+    if last.vertices is obstacle.vertices:
+        return obstacle
+    if not (np.array_equal(last.vertices, obstacle.vertices) and np.array_equal(last.faces, obstacle.faces)):
+        return obstacle
+    return last.moved_to(obstacle.center, obstacle.rotation).with_velocity(obstacle.velocity)
 
 
 def _idle_class() -> None:

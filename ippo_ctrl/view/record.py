@@ -42,16 +42,86 @@ import numpy as np
 from ippo_ctrl.control import Controller, JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.hardware.events import LoopCycle, RunResult
-from ippo_ctrl.scene.shapes import Sphere
+from ippo_ctrl.scene.shapes import Obstacle, shape_to_dict
 
 LOG = logging.getLogger("ippo_ctrl.view.record")
 #: The ROS 2 message of the measured state and of the command.
 JOINT_STATE = "sensor_msgs/msg/JointState"
 _NUMBER = {"type": ["number", "null"]}
 _VECTOR = {"type": "array", "items": _NUMBER}
-_SPHERE = {
-    "type": "object",
-    "properties": {"center": _VECTOR, "radius": {"type": "number"}, "velocity": _VECTOR},
+_POINT = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
+_LENGTH = {"type": "number", "minimum": 0}
+_POSITIVE = {"type": "number", "exclusiveMinimum": 0}
+_POSE = {
+    "center": {**_POINT, "description": "the origin of the shape's frame in the base frame [m]"},
+    "rotation": {
+        "type": "array",
+        "items": _POINT,
+        "minItems": 3,
+        "maxItems": 3,
+        "description": "the shape's axes in the base frame (3x3, by rows); left out: the identity",
+    },
+    "velocity": {**_POINT, "description": "linear velocity [m/s]"},
+}
+
+
+def _shape_schema(
+    kind: str, description: str, dims: Mapping[str, Any], required: Sequence[str], pose: Sequence[str]
+) -> dict[str, Any]:
+    """The JSON schema of one obstacle shape as :func:`~ippo_ctrl.scene.shapes.shape_to_dict` writes it:
+    ``type`` (``kind``; optional for a sphere), the dimensions ``dims`` and the ``pose`` fields of
+    :data:`_POSE`, of which ``required`` must be there."""
+    return {
+        "type": "object",
+        "description": description,
+        "properties": {"type": {"const": kind}, **dims, **{k: _POSE[k] for k in pose}},
+        "required": [*([] if kind == "sphere" else ["type"]), *required],
+        "additionalProperties": False,
+    }
+
+
+_POSED = ("center", "rotation", "velocity")
+#: One obstacle on ``/scene``: :func:`~ippo_ctrl.scene.shapes.shape_to_dict`'s data, one variant per ``type``.
+OBSTACLE_SCHEMA: dict[str, Any] = {
+    "description": "an obstacle shape in the base frame; without type, a sphere",
+    "oneOf": [
+        _shape_schema("sphere", "a sphere", {"radius": _POSITIVE}, ("center", "radius"), ("center", "velocity")),
+        _shape_schema(
+            "box",
+            "a box of full extents size along its own axes",
+            {"size": {**_POINT, "items": _POSITIVE}},
+            ("center", "size"),
+            _POSED,
+        ),
+        _shape_schema(
+            "capsule",
+            "the points within radius of a segment of length along its own z axis",
+            {"radius": _POSITIVE, "length": _LENGTH},
+            ("center", "radius", "length"),
+            _POSED,
+        ),
+        _shape_schema(
+            "cylinder",
+            "a solid cylinder of radius and full length along its own z axis",
+            {"radius": _POSITIVE, "length": _POSITIVE},
+            ("center", "radius", "length"),
+            _POSED,
+        ),
+        _shape_schema(
+            "mesh",
+            "the convex hull of vertices given in its own frame [m]",
+            {"vertices": {"type": "array", "items": _POINT, "minItems": 4}},
+            ("vertices",),
+            _POSED,
+        ),
+        _shape_schema(
+            "halfspace",
+            "the solid normal . x <= offset [m] (a table, a wall)",
+            {"normal": _POINT, "offset": {"type": "number"}},
+            ("normal", "offset"),
+            ("velocity",),
+        ),
+    ],
 }
 #: Topic -> (schema name, JSON schema) of the JSON channels.
 SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -98,7 +168,7 @@ SCHEMAS: dict[str, tuple[str, dict[str, Any]]] = {
                 "run": {"type": "integer"},
                 "cycle": {"type": "integer"},
                 "target": {"type": ["array", "null"], "items": {"type": "number"}},
-                "obstacles": {"type": "array", "items": _SPHERE},
+                "obstacles": {"type": "array", "items": OBSTACLE_SCHEMA},
             },
         },
     ),
@@ -153,9 +223,10 @@ def finite_list(values: Any) -> list[float | None]:
     return [v if math.isfinite(v) else None for v in np.asarray(values, dtype=float).ravel().tolist()]
 
 
-def sphere_dict(sphere: Sphere) -> dict[str, Any]:
-    """A sphere as the ``/scene`` channel writes it."""
-    return {"center": sphere.center.tolist(), "radius": sphere.radius, "velocity": sphere.velocity.tolist()}
+def obstacle_dict(obstacle: Obstacle) -> dict[str, Any]:
+    """An obstacle as the ``/scene`` channel writes it: :func:`~ippo_ctrl.scene.shapes.shape_to_dict`'s data
+    (``type``, dimensions, pose, velocity; :data:`OBSTACLE_SCHEMA`)."""
+    return shape_to_dict(obstacle)
 
 
 def _floats(values: Any) -> np.ndarray:
@@ -332,7 +403,7 @@ class Recorder:
         command: JointCommand,
         timing: tuple[float, float, float, bool],
         target: np.ndarray | None,
-        obstacles: Sequence[Sphere],
+        obstacles: Sequence[Obstacle],
         fresh: bool = True,
         sim: Mapping[str, Any] | None = None,
     ) -> None:
@@ -455,7 +526,7 @@ class Recorder:
         fresh: bool,
         timing: tuple[float, float, float, bool],
         target: np.ndarray | None,
-        obstacles: Sequence[Sphere],
+        obstacles: Sequence[Obstacle],
         sim: Mapping[str, Any] | None,
     ) -> None:
         self._sequence += 1
@@ -486,8 +557,8 @@ class Recorder:
         if scene is None or scene[1] is not obstacles or not _same(scene[0], target):
             self._scene = (target, obstacles)
             where = None if target is None else finite_list(target)
-            spheres = [sphere_dict(o) for o in obstacles]
-            self._json("/scene", {"run": run, "cycle": index, "target": where, "obstacles": spheres}, log_ns)
+            shapes = [obstacle_dict(o) for o in obstacles]
+            self._json("/scene", {"run": run, "cycle": index, "target": where, "obstacles": shapes}, log_ns)
         if sim is not None:
             fields = {k: (finite_list(v) if np.ndim(v) else _scalar(v)) for k, v in sim.items()}
             self._json("/sim", {"run": run, "cycle": index, **fields}, log_ns)
@@ -505,4 +576,13 @@ def _scalar(value: Any) -> Any:
     return finite(value)
 
 
-__all__ = ["CYCLE_TOPICS", "JOINT_STATE", "SCHEMAS", "Recorder", "finite", "finite_list", "sphere_dict"]
+__all__ = [
+    "CYCLE_TOPICS",
+    "JOINT_STATE",
+    "OBSTACLE_SCHEMA",
+    "SCHEMAS",
+    "Recorder",
+    "finite",
+    "finite_list",
+    "obstacle_dict",
+]

@@ -4,7 +4,10 @@ and the demo's figure from it (``ippo-ctrl replay run.mcap [--plot]``).
 :func:`read_record` reads every message in file order with ``mcap``'s streaming reader, so a file whose writer
 was killed (no index, no summary) reads up to its last whole record (the JSON channels with :mod:`json`, the ROS 2
 ones with ``rosbags``' CDR decoder) and groups them by run (a ``ControlLoop`` run or a closed-loop episode);
-the messages of one cycle share their MCAP sequence number. A ``null`` clearance reads back as ``inf``.
+the messages of one cycle share their MCAP sequence number. A ``null`` clearance reads back as ``inf``. The
+``/scene`` channel's obstacles stay JSON in :class:`RecordedRun`; :func:`obstacles_from_dicts` rebuilds the
+shapes (:func:`~ippo_ctrl.scene.shapes.shape_from_dict`; an obstacle without ``type``, from a record of
+spheres only, reads as a sphere).
 :func:`episode_results` rebuilds each episode's :class:`~ippo_ctrl.sim.closed_loop.Trace` and
 :class:`~ippo_ctrl.sim.closed_loop.EpisodeResult`; a ``ControlLoop`` run has no simulator, so its TCP comes
 from the robot model at the measured joints and its PyBullet clearances stay ``inf`` (not measured).
@@ -28,6 +31,7 @@ from ippo_ctrl.exceptions import ConfigurationError
 
 if TYPE_CHECKING:
     from ippo_ctrl.scene.sampling import Scene
+    from ippo_ctrl.scene.shapes import Obstacle
     from ippo_ctrl.sim.closed_loop import EpisodeResult
     from ippo_ctrl.view.live import LiveView
 
@@ -176,7 +180,6 @@ def episode_results(runs: list[RecordedRun]) -> tuple[list[EpisodeResult], list[
     speed limits [rad/s]: what :func:`ippo_ctrl.demo.plot` draws."""
     from ippo_ctrl.robot.model import RobotModel
     from ippo_ctrl.scene.sampling import Scene
-    from ippo_ctrl.scene.shapes import Sphere
     from ippo_ctrl.sim.closed_loop import THRESHOLDS_MM, Trace, summarize
 
     if not runs:
@@ -210,9 +213,9 @@ def episode_results(runs: list[RecordedRun]) -> tuple[list[EpisodeResult], list[
             contact[0] = True
         n_obs = max((len(o) for o in obstacles), default=0)
         centers = np.full((n, n_obs, 3), math.nan)
-        for k, spheres in enumerate(obstacles):
-            for i, sphere in enumerate(spheres):
-                centers[k, i] = sphere["center"]
+        for k, shapes in enumerate(obstacles):
+            for i, shape in enumerate(shapes):
+                centers[k, i] = _center(shape)
         dt = float(info.get("dt_s") or 1.0 / float(info["rate_hz"]))
         trace = Trace(
             t_s=dt * np.arange(1, n + 1),
@@ -245,8 +248,8 @@ def episode_results(runs: list[RecordedRun]) -> tuple[list[EpisodeResult], list[
         )
         first = run.scenes[0] if run.scenes else {"target": None, "obstacles": []}
         target = info.get("target", first["target"])
-        spheres = info.get("obstacles", first["obstacles"])
-        scenes.append(Scene(np.asarray(target, dtype=float), tuple(Sphere(o["center"], o["radius"]) for o in spheres)))
+        shapes = obstacles_from_dicts(info.get("obstacles", first["obstacles"]))
+        scenes.append(Scene(np.asarray(target, dtype=float), shapes))  # type: ignore[arg-type]
         results.append(result)
         limit = np.asarray(info.get("speed_limit_rad_s", robot.limits.velocity), dtype=float)
     if not results:
@@ -264,7 +267,55 @@ def plot_record(path: str | os.PathLike[str], out: str | os.PathLike[str]) -> Pa
     return figure
 
 
-__all__ = ["INF_WHEN_NULL", "RecordedRun", "episode_results", "plot_record", "read_record", "summary"]
+def obstacles_from_dicts(shapes: Sequence[dict[str, Any]], previous: Sequence[Obstacle] = ()) -> tuple[Obstacle, ...]:
+    """The obstacles of a ``/scene`` message (its ``obstacles``, :func:`~ippo_ctrl.scene.shapes.shape_to_dict`'s
+    data). A convex mesh whose vertices are the corners of the mesh at the same index of ``previous`` (in any
+    order) is that mesh moved (no new hull, and the same ``geometry_key``: a collision model only moves it)."""
+    from ippo_ctrl.scene.shapes import ConvexMesh, shape_from_dict
+
+    out: list[Obstacle] = []
+    for i, data in enumerate(shapes):
+        last = previous[i] if i < len(previous) else None
+        if (
+            isinstance(last, ConvexMesh)
+            and data.get("type") == "mesh"
+            and _same_points(last.vertices, np.asarray(data.get("vertices"), dtype=float))
+        ):
+            rotation = data.get("rotation", np.eye(3))
+            velocity = data.get("velocity", np.zeros(3))
+            out.append(last.moved_to(data.get("center", np.zeros(3)), rotation).with_velocity(velocity))
+        else:
+            out.append(shape_from_dict(data))
+    return tuple(out)
+
+
+def _same_points(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether ``a`` and ``b`` hold the same points (rows), in any order."""
+    if a.shape != b.shape:
+        return False
+    return bool(np.array_equal(a[np.lexsort(a.T[::-1])], b[np.lexsort(b.T[::-1])]))
+
+
+def _center(shape: dict[str, Any]) -> np.ndarray:
+    """An obstacle's ``center`` [m] from its ``/scene`` data (a half-space's: the plane's point nearest the
+    origin)."""
+    if "center" in shape:
+        return np.asarray(shape["center"], dtype=float)
+    if "normal" in shape:
+        normal = np.asarray(shape["normal"], dtype=float)
+        return normal / np.linalg.norm(normal) * float(shape["offset"])
+    return np.zeros(3)
+
+
+__all__ = [
+    "INF_WHEN_NULL",
+    "RecordedRun",
+    "episode_results",
+    "obstacles_from_dicts",
+    "plot_record",
+    "read_record",
+    "summary",
+]
 
 
 def replay_into(view: LiveView, runs: Sequence[RecordedRun], speed: float = 1.0) -> int:
@@ -272,7 +323,6 @@ def replay_into(view: LiveView, runs: Sequence[RecordedRun], speed: float = 1.0)
     their recorded rate times ``speed``: the robot (measured and commanded), the target, the obstacles, the
     status. Returns the frames published."""
     from ippo_ctrl.robot.model import RobotModel
-    from ippo_ctrl.scene.shapes import Sphere
     from ippo_ctrl.view import live
 
     if not speed > 0:
@@ -292,7 +342,7 @@ def replay_into(view: LiveView, runs: Sequence[RecordedRun], speed: float = 1.0)
         rate = float(run.info.get("rate_hz") or 1.0 / float(run.info.get("dt_s") or 0.002))
         every = max(1, round(rate / view.rate_hz))
         started = time.perf_counter()
-        spheres: tuple[Sphere, ...] = ()
+        shapes: tuple[Obstacle, ...] = ()
         last: Any = None
         for k in [*range(0, n - 1, every), n - 1]:  # the last cycle too: the view ends where the run ended
             row = controller[k]
@@ -302,7 +352,7 @@ def replay_into(view: LiveView, runs: Sequence[RecordedRun], speed: float = 1.0)
                 time.sleep(wait)
             if obstacles[k] is not last:
                 last = obstacles[k]
-                spheres = tuple(Sphere(o["center"], o["radius"]) for o in last)
+                shapes = obstacles_from_dicts(last, shapes)
             target = targets[k].copy() if np.all(np.isfinite(targets[k])) else None
             clearance = row["min_clearance_m"]
             view.publish(
@@ -315,7 +365,7 @@ def replay_into(view: LiveView, runs: Sequence[RecordedRun], speed: float = 1.0)
                     tuple(row["active"]),
                     math.inf if clearance is None else float(clearance),
                     target,
-                    spheres,
+                    shapes,
                 )
             )
             published += 1
