@@ -24,14 +24,18 @@ from ippo_ctrl.exceptions import (
 from ippo_ctrl.policy.policy import Policy
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.safety.filter import SafetyConfig
-from ippo_ctrl.scene.shapes import HalfSpace, Sphere
+from ippo_ctrl.scene.shapes import Box, Capsule, ConvexMesh, Cylinder, HalfSpace, Sphere
 
 __version__ = "0.2.0"
 
 __all__ = [
+    "Box",
+    "Capsule",
     "ConfigurationError",
     "Controller",
     "ControllerConfig",
+    "ConvexMesh",
+    "Cylinder",
     "DataFileError",
     "Diagnostics",
     "HalfSpace",

@@ -1,6 +1,8 @@
 """Clearances from first principles, for tests only: the capsules placed by forward kinematics on a RobotModel of
-the oracle's own, then point-segment (obstacles), end-height (table) and segment-segment (self) distances in
-numpy. No Coal, no ``CollisionModel``: the library's distance machinery is what it checks.
+the oracle's own, then point-segment (spheres), end-height (table) and segment-segment (self) distances in
+numpy, and for every other obstacle shape its signed distance function (:func:`shape_sdf`) minimised along
+each capsule's segment (:func:`segment_shape_distances`). No Coal, no ``CollisionModel``: the library's
+distance machinery is what it checks.
 
 Which capsules meet the table and which pairs can collide with each other is typed in again here on purpose
 (not imported from ``ippo_ctrl.robot.collision``), so a change there that drops a pair shows up as a
@@ -16,7 +18,7 @@ import numpy as np
 import pinocchio as pin
 
 from ippo_ctrl.robot.model import RobotModel
-from ippo_ctrl.scene.shapes import Sphere
+from ippo_ctrl.scene.shapes import Box, Capsule, ConvexMesh, Cylinder, HalfSpace, Obstacle, Sphere
 
 #: Links that stand on the table by design (the base and the shoulder): never checked against it.
 TABLE_EXEMPT = ("base_link", "shoulder_link")
@@ -72,6 +74,90 @@ def point_segment_distances(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.n
     return np.sqrt(np.einsum("ij,ij->i", gap, gap))
 
 
+def _triangle_distances(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Distance [m] from each point ``p`` (m, 3) to each triangle ``a b c`` (f, 3) -> (m, f): to its plane where
+    the point's projection falls inside it, else to the nearest of its edges."""
+    n = np.cross(b - a, c - a)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    rel = p[:, None, :] - a[None]  # (m, f, 3)
+    height = np.einsum("mfi,fi->mf", rel, n)
+    proj = p[:, None, :] - height[..., None] * n[None]
+    inside = np.ones(height.shape, dtype=bool)
+    for u, v in ((a, b), (b, c), (c, a)):  # the projection is on the inner side of every edge
+        inside &= np.einsum("mfi,fi->mf", np.cross(v - u, proj - u[None]), n) >= 0
+    edges = np.full(height.shape, np.inf)
+    for u, v in ((a, b), (b, c), (c, a)):
+        w = v - u
+        t = np.clip(np.einsum("mfi,fi->mf", p[:, None, :] - u[None], w) / np.einsum("fi,fi->f", w, w), 0.0, 1.0)
+        gap = p[:, None, :] - (u[None] + t[..., None] * w[None])
+        edges = np.minimum(edges, np.linalg.norm(gap, axis=2))
+    return np.where(inside, np.abs(height), edges)
+
+
+def shape_sdf(obstacle: Obstacle, points: np.ndarray) -> np.ndarray:
+    """Signed distance [m] from each point (m, 3) to ``obstacle``'s surface (negative inside), from its
+    definition in :mod:`ippo_ctrl.scene.shapes`: textbook formulas in the shape's own frame."""
+    p = np.atleast_2d(np.asarray(points, dtype=float))
+    if isinstance(obstacle, HalfSpace):
+        return p @ obstacle.normal - obstacle.offset
+    local = (p - obstacle.center) @ obstacle.rotation  # rows: R^T (p - c)
+    if isinstance(obstacle, Sphere):
+        return np.linalg.norm(local, axis=1) - obstacle.radius
+    if isinstance(obstacle, Box):
+        q = np.abs(local) - obstacle.size / 2
+        return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+    if isinstance(obstacle, Capsule):
+        half = obstacle.length / 2
+        axis = np.zeros_like(local)
+        axis[:, 2] = np.clip(local[:, 2], -half, half)
+        return np.linalg.norm(local - axis, axis=1) - obstacle.radius
+    if isinstance(obstacle, Cylinder):
+        q = np.stack(
+            [np.hypot(local[:, 0], local[:, 1]) - obstacle.radius, np.abs(local[:, 2]) - obstacle.length / 2], 1
+        )
+        return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+    if isinstance(obstacle, ConvexMesh):
+        v, f = obstacle.vertices, obstacle.faces
+        a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+        n = np.cross(b - a, c - a)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        planes = np.einsum("mi,fi->mf", local, n) - np.einsum("fi,fi->f", a, n)[None]
+        inner = planes.max(axis=1)
+        outside = _triangle_distances(local, a, b, c).min(axis=1)
+        return np.where(inner <= 0, inner, outside)
+    raise TypeError(f"not an obstacle shape: {type(obstacle).__name__}")
+
+
+def segment_shape_distances(obstacle: Obstacle, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The smallest signed distance [m] from each segment ``a``-``b`` (k, 3) to ``obstacle``, and the point of
+    each segment where it is reached (k, 3). The signed distance of a convex shape is convex along a segment, so
+    a golden-section search over the segment's parameter finds its minimum (to 2e-7 of the segment's length);
+    a half-space's is linear, so one of the ends."""
+    u = b - a
+    if isinstance(obstacle, HalfSpace):
+        fa, fb = shape_sdf(obstacle, a), shape_sdf(obstacle, b)
+        return np.minimum(fa, fb), np.where((fa <= fb)[:, None], a, b)
+    ratio = (np.sqrt(5.0) - 1.0) / 2.0
+    lo, hi = np.zeros(a.shape[0]), np.ones(a.shape[0])
+    t1, t2 = hi - ratio, lo + ratio
+    f1, f2 = shape_sdf(obstacle, a + t1[:, None] * u), shape_sdf(obstacle, a + t2[:, None] * u)
+    for _ in range(32):
+        left = f1 <= f2  # the minimum lies in [lo, t2]: t2 moves to t1, a new t1 is evaluated
+        hi = np.where(left, t2, hi)
+        lo = np.where(left, lo, t1)
+        new_t = np.where(left, hi - ratio * (hi - lo), lo + ratio * (hi - lo))
+        f_new = shape_sdf(obstacle, a + new_t[:, None] * u)
+        t2, f2, t1, f1 = (
+            np.where(left, t1, new_t),
+            np.where(left, f1, f_new),
+            np.where(left, new_t, t2),
+            np.where(left, f_new, f2),
+        )
+    t = (lo + hi) / 2
+    point = a + t[:, None] * u
+    return shape_sdf(obstacle, point), point
+
+
 class ClearanceOracle:
     """Surface distances of a robot's capsules to obstacle spheres, the table ``z = 0`` and each other.
 
@@ -105,13 +191,34 @@ class ClearanceOracle:
         pos = np.array([data.oMf[f].translation for f in self._frames])
         return np.einsum("kij,kj->ki", rot, self._a) + pos, np.einsum("kij,kj->ki", rot, self._b) + pos
 
-    def clearances(self, q: np.ndarray, obstacles: Sequence[Sphere] = ()) -> Clearances:
-        """The smallest obstacle, table and self clearance [m] at ``q`` [rad] (obstacles: every capsule)."""
+    def obstacle_distances(self, q: np.ndarray, obstacle: Obstacle) -> np.ndarray:
+        """Each capsule's signed surface distance [m] to one obstacle at ``q`` [rad], (k,)."""
+        return self._to_obstacle(*self.segments(q), obstacle, np.inf)
+
+    def _to_obstacle(self, a: np.ndarray, b: np.ndarray, obstacle: Obstacle, exact_below_m: float) -> np.ndarray:
+        """Each capsule's distance to ``obstacle``: exact where it is under ``exact_below_m``, else a lower bound
+        that is at least that (from the sphere around the shape's centre that holds it)."""
+        if isinstance(obstacle, Sphere):
+            return point_segment_distances(obstacle.center, a, b) - self.radius - obstacle.radius
+        if isinstance(obstacle, HalfSpace):  # exact and cheap: the nearer end
+            return segment_shape_distances(obstacle, a, b)[0] - self.radius
+        bound = point_segment_distances(obstacle.center, a, b) - obstacle.bounding_radius - self.radius
+        out = bound.copy()
+        near = bound < exact_below_m
+        if near.any():
+            out[near] = segment_shape_distances(obstacle, a[near], b[near])[0] - self.radius[near]
+        return out
+
+    def clearances(
+        self, q: np.ndarray, obstacles: Sequence[Obstacle] = (), exact_below_m: float = np.inf
+    ) -> Clearances:
+        """The smallest obstacle, table and self clearance [m] at ``q`` [rad] (obstacles: every capsule). An
+        obstacle clearance of ``exact_below_m`` [m] or more may be a lower bound (cheaper: exact distances to
+        non-spheres are a search)."""
         a, b = self.segments(q)
         obstacle = np.inf
         for o in obstacles:
-            d = point_segment_distances(np.asarray(o.center, dtype=float), a, b) - self.radius - o.radius
-            obstacle = min(obstacle, float(d.min()))
+            obstacle = min(obstacle, float(self._to_obstacle(a, b, o, exact_below_m).min()))
         low = np.minimum(a[:, 2], b[:, 2]) - self.radius
         table = float(low[self._table].min())
         i, j = self._self_i, self._self_j

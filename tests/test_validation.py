@@ -85,7 +85,7 @@ def test_shapes_validate(robot: RobotModel) -> None:
     sphere = Sphere([0.1, 0.2, 0.3])
     with pytest.raises(ValueError, match="read-only"):
         sphere.center[0] = 1.0
-    with pytest.raises(InvalidInputError, match=re.escape("obstacles[0] must be a Sphere. Got: tuple")):
+    with pytest.raises(InvalidInputError, match=re.escape("obstacles[0] must be an obstacle shape (Sphere, Box")):
         CollisionModel(robot, [(0.1, 0.2, 0.3)])  # type: ignore[list-item]
 
 

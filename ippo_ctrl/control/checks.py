@@ -56,8 +56,7 @@ def target_problem(
             f"(expected >= {clearances['table']} m)"
         )
     need = clearances["obstacle"]
-    for k, obs in enumerate(collision.obstacles):
-        surface = float(np.linalg.norm(target - obs.center)) - obs.radius
+    for k, surface in enumerate(collision.surface_distances(target).tolist()):
         if surface < need:
             return f"target is {surface:.4g} m from obstacle {k}'s surface (expected >= {need} m)"
     return ""

@@ -62,7 +62,7 @@ from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import JointLimits, RobotModel
 from ippo_ctrl.safety import MotionState, SafetyFilter, TaskTerm
 from ippo_ctrl.safety._kernels import advance, within_limits
-from ippo_ctrl.scene.shapes import Sphere
+from ippo_ctrl.scene.shapes import Obstacle, Sphere, check_obstacles
 from ippo_ctrl.scene.tracking import VelocityTracker
 
 #: Relative slack of the final guard's limit checks (floating-point rounding only).
@@ -238,23 +238,20 @@ class Controller:
             self._forget_progress()
             self._drop_query()
 
-    def set_obstacles(self, obstacles: Sequence[Sphere], t: float | None = None) -> None:
-        """Replace the obstacle spheres (centres [m], radii [m], velocities [m/s]); any time.
+    def set_obstacles(self, obstacles: Sequence[Obstacle], t: float | None = None) -> None:
+        """Replace the obstacles (any shape of :mod:`ippo_ctrl.scene.shapes`, with poses [m] and velocities
+        [m/s]); any time.
 
-        With ``t`` [s] (the time they were seen, on the clock of ``RobotState.t``), a sphere given without a
+        With ``t`` [s] (the time they were seen, on the clock of ``RobotState.t``), an obstacle given without a
         velocity (zero) gets one estimated from its centres in successive calls with the same obstacle count
         (:class:`~ippo_ctrl.scene.tracking.VelocityTracker`): what a tracker that reports only positions needs.
         """
-        obstacles = tuple(obstacles)
-        for i, obs in enumerate(obstacles):
-            if not isinstance(obs, Sphere):
-                raise InvalidInputError(f"obstacles[{i}] must be a Sphere. Got: {type(obs).__name__}")
+        obstacles = check_obstacles(obstacles)
         if t is not None:
             centers = np.array([o.center for o in obstacles]).reshape(-1, 3)
             estimate = self._obstacle_tracker.update(centers, float(t))
             obstacles = tuple(
-                o if np.any(o.velocity) else Sphere(o.center, o.radius, v)
-                for o, v in zip(obstacles, estimate, strict=True)
+                o if np.any(o.velocity) else o.with_velocity(v) for o, v in zip(obstacles, estimate, strict=True)
             )
         self.collision.set_obstacles(obstacles)
         self._scene_issue = self._scene_problem()

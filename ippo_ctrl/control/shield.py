@@ -41,7 +41,7 @@ from ippo_ctrl.control.types import JointCommand, RobotState
 from ippo_ctrl.exceptions import InvalidInputError
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.safety import MotionState
-from ippo_ctrl.scene.shapes import Sphere
+from ippo_ctrl.scene.shapes import Obstacle
 
 #: The smoother "limited" a position command that it left more than this far off in a cycle [rad], or a
 #: velocity command more than this much off [rad/s] (a smooth stream's own lag stays below both).
@@ -84,7 +84,7 @@ class Shield:
     def robot(self) -> RobotModel:
         return self.controller.robot
 
-    def set_obstacles(self, obstacles: Sequence[Sphere], t: float | None = None) -> None:
+    def set_obstacles(self, obstacles: Sequence[Obstacle], t: float | None = None) -> None:
         """The obstacles (see :meth:`Controller.set_obstacles`, velocities estimated with ``t``)."""
         self.controller.set_obstacles(obstacles, t)
 

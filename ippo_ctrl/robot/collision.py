@@ -37,7 +37,7 @@ import pinocchio as pin
 from ippo_ctrl.exceptions import InvalidInputError
 from ippo_ctrl.robot.geometry import CapsuleGeometry
 from ippo_ctrl.robot.model import RobotModel
-from ippo_ctrl.scene.shapes import HalfSpace, Sphere
+from ippo_ctrl.scene.shapes import Box, Capsule, ConvexMesh, Cylinder, HalfSpace, Obstacle, Sphere, check_obstacles
 
 #: The default table: its top is the plane z = 0 that the robot base stands on.
 TABLE_TOP = HalfSpace.table_top(0.0)
@@ -235,12 +235,41 @@ def _world_object(name: str, shape: coal.ShapeBase, translation: np.ndarray) -> 
     return pin.GeometryObject(name, 0, 0, pin.SE3(np.eye(3), translation), shape)
 
 
+def coal_shape(obstacle: Obstacle) -> coal.ShapeBase:
+    """The Coal shape of an obstacle, in the obstacle's own frame (:func:`placement` places it)."""
+    if isinstance(obstacle, Sphere):
+        return coal.Sphere(obstacle.radius)
+    if isinstance(obstacle, Box):
+        return coal.Box(*obstacle.size.tolist())  # Coal takes the full edge lengths
+    if isinstance(obstacle, Capsule):
+        return coal.Capsule(obstacle.radius, obstacle.length)  # and the full length of the segment
+    if isinstance(obstacle, Cylinder):
+        return coal.Cylinder(obstacle.radius, obstacle.length)
+    if isinstance(obstacle, ConvexMesh):
+        cloud = coal.StdVec_Vec3s()
+        for p in obstacle.vertices:
+            cloud.append(p)
+        return coal.Convex.convexHull(cloud, False, None)
+    if isinstance(obstacle, HalfSpace):
+        return coal.Halfspace(np.asarray(obstacle.normal), float(obstacle.offset))
+    raise InvalidInputError(f"not an obstacle shape: {type(obstacle).__name__}")
+
+
+def placement(obstacle: Obstacle) -> pin.SE3:
+    """Where an obstacle's Coal shape sits in the base frame (the identity for a half-space, which Coal places
+    by its own normal and offset)."""
+    if isinstance(obstacle, HalfSpace):
+        return pin.SE3.Identity()
+    return pin.SE3(np.asarray(obstacle.rotation), np.asarray(obstacle.center))
+
+
 class CollisionModel:
-    """Coal geometry of a robot plus obstacle spheres and a table half-space.
+    """Coal geometry of a robot plus obstacles and a table half-space.
 
     Args:
         robot: The kinematic model; its ``data`` is shared (one FK serves both).
-        obstacles: Obstacle spheres in the base frame. Change them any time with :meth:`set_obstacles`.
+        obstacles: Obstacle shapes in the base frame (:mod:`ippo_ctrl.scene.shapes`). Change them any time with
+            :meth:`set_obstacles`.
         table: The table as a half-space (default: the plane ``z = 0`` the base stands on); ``None`` for none.
         self_collision: Whether :meth:`all_distances` includes the wrist/tool against base and upper arm.
     """
@@ -248,29 +277,26 @@ class CollisionModel:
     def __init__(
         self,
         robot: RobotModel,
-        obstacles: Sequence[Sphere] = (),
+        obstacles: Sequence[Obstacle] = (),
         table: HalfSpace | None = TABLE_TOP,
         self_collision: bool = True,
     ) -> None:
         self.robot = robot
         self.table = table
         self.self_collision = self_collision
-        self._obstacles: tuple[Sphere, ...] = ()
+        self._obstacles: tuple[Obstacle, ...] = ()
         self._lever = _levers(robot)  # pair_speeds' table: it depends on the robot alone
-        self._build(tuple(obstacles))
+        self._build(check_obstacles(obstacles))
 
     # -- construction -----------------------------------------------------------------------------------------
 
-    def _build(self, obstacles: tuple[Sphere, ...]) -> None:
-        for i, obs in enumerate(obstacles):
-            if not isinstance(obs, Sphere):
-                raise InvalidInputError(f"obstacles[{i}] must be a Sphere. Got: {type(obs).__name__}")
+    def _build(self, obstacles: tuple[Obstacle, ...]) -> None:
         robot = self.robot
         layout = robot.collision_layout
         gm = pin.GeometryModel()
         capsule_ids = [gm.addGeometryObject(_capsule_object(robot, c)) for c in robot.capsules]
         obstacle_ids = [
-            gm.addGeometryObject(_world_object(f"obstacle_{i}", coal.Sphere(o.radius), o.center))
+            gm.addGeometryObject(pin.GeometryObject(f"obstacle_{i}", 0, 0, placement(o), coal_shape(o)))
             for i, o in enumerate(obstacles)
         ]
         table_id = None
@@ -369,26 +395,42 @@ class CollisionModel:
     # -- obstacles ------------------------------------------------------------------------------------------------
 
     @property
-    def obstacles(self) -> tuple[Sphere, ...]:
-        """The current obstacle spheres (their velocities also as :attr:`obstacle_velocities`, (n, 3) [m/s],
-        and :attr:`obstacles_moving`, whether any is non-zero)."""
+    def obstacles(self) -> tuple[Obstacle, ...]:
+        """The current obstacles (their velocities also as :attr:`obstacle_velocities`, (n, 3) [m/s], and
+        :attr:`obstacles_moving`, whether any is non-zero)."""
         return self._obstacles
 
-    def set_obstacles(self, obstacles: Sequence[Sphere]) -> None:
-        """Replace the obstacles. Same count and radii: only the placements change (cheap); else rebuild."""
-        obstacles = tuple(obstacles)
+    def set_obstacles(self, obstacles: Sequence[Obstacle]) -> None:
+        """Replace the obstacles. The same count, kinds and sizes (``geometry_key``): only the poses change
+        (cheap); else the geometry is rebuilt."""
+        obstacles = check_obstacles(obstacles)
         same_shape = len(obstacles) == len(self._obstacles) and all(
-            isinstance(new, Sphere) and new.radius == old.radius
-            for new, old in zip(obstacles, self._obstacles, strict=True)
+            new.geometry_key == old.geometry_key for new, old in zip(obstacles, self._obstacles, strict=True)
         )
         if not same_shape:
             self._build(obstacles)
             return
+        objects = self.geometry_model.geometryObjects
         for gid, obs in zip(self._obstacle_ids, obstacles, strict=True):
-            self.geometry_model.geometryObjects[gid].placement = pin.SE3(np.eye(3), obs.center)
+            objects[gid].placement = placement(obs)
         self._set_obstacle_state(obstacles)
 
-    def _set_obstacle_state(self, obstacles: tuple[Sphere, ...]) -> None:
+    def surface_distances(self, point: np.ndarray) -> np.ndarray:
+        """Per obstacle, the signed distance [m] from ``point`` (3,) [m] to its surface (negative inside)."""
+        probe = coal.Sphere(1e-9)
+        where = coal.Transform3s(np.eye(3), np.asarray(point, dtype=float))
+        request = coal.DistanceRequest()
+        request.enable_signed_distance = True
+        out = np.empty(len(self._obstacles))
+        objects = self.geometry_model.geometryObjects
+        for k, gid in enumerate(self._obstacle_ids):
+            obj = objects[gid]
+            result = coal.DistanceResult()
+            pose = coal.Transform3s(obj.placement.rotation, obj.placement.translation)
+            out[k] = coal.distance(obj.geometry, pose, probe, where, request, result) + 1e-9
+        return out
+
+    def _set_obstacle_state(self, obstacles: tuple[Obstacle, ...]) -> None:
         self._obstacles = obstacles
         self.obstacle_velocities = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 3)
         self.obstacles_moving = bool(np.any(self.obstacle_velocities))

@@ -1,4 +1,4 @@
-"""Obstacles that move through a scene: :class:`ObstacleMotion` (one sphere on a straight line, then at rest) and
+"""Obstacles that move through a scene: :class:`ObstacleMotion` (one obstacle on a straight line, then at rest) and
 :func:`approaching_obstacle` (a sphere that comes at the arm's goal from the side, as the demo's moving scenes)."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from ippo_ctrl import _validate
 from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.scene.sampling import Scene, SceneSampler
-from ippo_ctrl.scene.shapes import Sphere
+from ippo_ctrl.scene.shapes import Obstacle, Sphere
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,13 +37,13 @@ class ObstacleMotion:
         if not self.stop_s > 0:
             raise ConfigurationError(f"ObstacleMotion.stop_s must be > 0. Got: {self.stop_s!r}")
 
-    def obstacles_at(self, obstacles: Sequence[Sphere], t_s: float) -> tuple[Sphere, ...]:
+    def obstacles_at(self, obstacles: Sequence[Obstacle], t_s: float) -> tuple[Obstacle, ...]:
         """The obstacles at time ``t_s`` [s]: the moving one displaced and carrying its velocity (0 at rest)."""
         out = list(obstacles)
         moving = out[self.index]
         moving_now = t_s < self.stop_s
         center = moving.center + self.velocity * min(t_s, self.stop_s)
-        out[self.index] = Sphere(center, moving.radius, self.velocity if moving_now else np.zeros(3))
+        out[self.index] = moving.moved_to(center).with_velocity(self.velocity if moving_now else np.zeros(3))
         return tuple(out)
 
 

@@ -1,18 +1,64 @@
-"""Obstacle shapes in the robot's base frame: spheres (the paper's obstacles) and half-spaces (the table)."""
+"""Obstacle shapes in the robot's base frame: spheres (the paper's obstacles), boxes, capsules, cylinders,
+convex meshes and half-spaces (a table, a wall).
+
+Each shape is placed by a pose, its ``center`` [m] (the origin of the shape's own frame, in the base frame)
+and its ``rotation`` (3x3, the shape's axes in the base frame), and moves with a linear ``velocity`` [m/s]:
+every point of it moves at that velocity (a shape that turns is given as successive poses, each with its
+linear velocity). The safety filter, the final guard and the policy's distance features see every shape
+through Coal's distances (:mod:`ippo_ctrl.robot.collision`).
+
+Every shape has the same small interface, :data:`Obstacle`: ``center``, ``rotation``, ``velocity``,
+``moved_to(center, rotation=None)``, ``with_velocity(velocity)``, ``bounding_radius`` (the radius of a
+sphere around ``center`` that holds the shape; ``inf`` for a half-space) and ``geometry_key`` (equal for two
+shapes of the same kind and size, so that a scene update that only moves them is cheap).
+"""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Union
 
 import numpy as np
 
 from ippo_ctrl import _validate
 from ippo_ctrl.exceptions import InvalidInputError
 
+_IDENTITY = np.eye(3)
+_IDENTITY.setflags(write=False)
+
 
 def _frozen(arr: np.ndarray) -> np.ndarray:
     arr.setflags(write=False)
     return arr
+
+
+def _rotation(value: object, name: str) -> np.ndarray:
+    """``value`` as a rotation matrix: 3x3, orthonormal and right-handed within 1e-6."""
+    if value is None or value is _IDENTITY:
+        return _IDENTITY
+    try:
+        r = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{name} must be a 3x3 rotation matrix. Got: {value!r}") from exc
+    if r.shape != (3, 3) or not np.all(np.isfinite(r)):
+        raise InvalidInputError(f"{name} must be a finite 3x3 rotation matrix. Got shape {r.shape}: {r.tolist()}")
+    if not np.allclose(r.T @ r, _IDENTITY, atol=1e-6) or np.linalg.det(r) < 0:
+        raise InvalidInputError(f"{name} must be orthonormal with determinant +1. Got: {r.tolist()}")
+    return _frozen(r.copy())
+
+
+def _velocity(value: object, name: str) -> np.ndarray:
+    return _frozen(_validate.vector(value, 3, name).copy())
+
+
+def _zero() -> np.ndarray:
+    return np.zeros(3)
+
+
+def _center_text(center: np.ndarray) -> str:
+    return ", ".join(f"{v:.3f}" for v in center)
 
 
 @dataclass(frozen=True, eq=False)
@@ -28,41 +74,336 @@ class Sphere:
 
     center: np.ndarray
     radius: float = 0.025
-    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    velocity: np.ndarray = field(default_factory=_zero)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "center", _frozen(_validate.vector(self.center, 3, "Sphere.center")))
+        object.__setattr__(self, "center", _frozen(_validate.vector(self.center, 3, "Sphere.center").copy()))
         object.__setattr__(self, "radius", _validate.positive(self.radius, "Sphere.radius"))
-        object.__setattr__(self, "velocity", _frozen(_validate.vector(self.velocity, 3, "Sphere.velocity")))
+        object.__setattr__(self, "velocity", _velocity(self.velocity, "Sphere.velocity"))
 
-    def moved_to(self, center: np.ndarray) -> Sphere:
-        """The same sphere (radius, velocity) at a new centre [m]."""
+    @property
+    def rotation(self) -> np.ndarray:
+        """The identity (a sphere looks the same in every orientation)."""
+        return _IDENTITY
+
+    @property
+    def bounding_radius(self) -> float:
+        """The radius [m]."""
+        return self.radius
+
+    @property
+    def geometry_key(self) -> tuple:
+        """``("sphere", radius)``."""
+        return ("sphere", self.radius)
+
+    def moved_to(self, center: np.ndarray, rotation: np.ndarray | None = None) -> Sphere:
+        """The same sphere (radius, velocity) at a new centre [m]; ``rotation`` is ignored."""
         return Sphere(center, self.radius, self.velocity)
 
+    def with_velocity(self, velocity: np.ndarray) -> Sphere:
+        """The same sphere moving at ``velocity`` [m/s]."""
+        return Sphere(self.center, self.radius, velocity)
+
     def __repr__(self) -> str:
-        c = ", ".join(f"{v:.3f}" for v in self.center)
-        return f"Sphere(center=({c}), radius={self.radius:.3f})"
+        return f"Sphere(center=({_center_text(self.center)}), radius={self.radius:.3f})"
+
+
+@dataclass(frozen=True, eq=False)
+class Box:
+    """A box: ``size`` [m] its full extents along its own x, y and z axes, centred on ``center``.
+
+    Attributes:
+        center: Centre in the base frame [m], shape (3,).
+        size: Edge lengths [m], shape (3,), each > 0.
+        rotation: The box's axes in the base frame, 3x3 (default: aligned with the base).
+        velocity: Linear velocity [m/s], shape (3,).
+    """
+
+    center: np.ndarray
+    size: np.ndarray
+    rotation: np.ndarray = field(default_factory=lambda: _IDENTITY)
+    velocity: np.ndarray = field(default_factory=_zero)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center", _frozen(_validate.vector(self.center, 3, "Box.center").copy()))
+        size = _validate.vector(self.size, 3, "Box.size").copy()
+        if np.any(size <= 0):
+            raise InvalidInputError(f"Box.size must be positive along every axis. Got: {size.tolist()}")
+        object.__setattr__(self, "size", _frozen(size))
+        object.__setattr__(self, "rotation", _rotation(self.rotation, "Box.rotation"))
+        object.__setattr__(self, "velocity", _velocity(self.velocity, "Box.velocity"))
+
+    @property
+    def bounding_radius(self) -> float:
+        """Half the box's diagonal [m]."""
+        return float(np.linalg.norm(self.size)) / 2
+
+    @property
+    def geometry_key(self) -> tuple:
+        """``("box", *size)``."""
+        return ("box", *self.size.tolist())
+
+    def moved_to(self, center: np.ndarray, rotation: np.ndarray | None = None) -> Box:
+        """The same box at a new centre [m] (and orientation, if given)."""
+        return Box(center, self.size, self.rotation if rotation is None else rotation, self.velocity)
+
+    def with_velocity(self, velocity: np.ndarray) -> Box:
+        """The same box moving at ``velocity`` [m/s]."""
+        return Box(self.center, self.size, self.rotation, velocity)
+
+    def __repr__(self) -> str:
+        s = ", ".join(f"{v:.3f}" for v in self.size)
+        return f"Box(center=({_center_text(self.center)}), size=({s}))"
+
+
+@dataclass(frozen=True, eq=False)
+class Capsule:
+    """A capsule: the points within ``radius`` of a segment of ``length`` along its own z axis, centred on
+    ``center`` (its cap centres at ``center +- rotation[:, 2] * length / 2``).
+
+    Attributes:
+        center: Centre of the segment in the base frame [m], shape (3,).
+        radius: Radius [m], > 0.
+        length: Length of the segment between the cap centres [m], >= 0 (0: a sphere).
+        rotation: The capsule's axes in the base frame, 3x3; its segment runs along the third column.
+        velocity: Linear velocity [m/s], shape (3,).
+    """
+
+    center: np.ndarray
+    radius: float
+    length: float
+    rotation: np.ndarray = field(default_factory=lambda: _IDENTITY)
+    velocity: np.ndarray = field(default_factory=_zero)
+
+    def __post_init__(self) -> None:
+        _axial_init(self, "Capsule", allow_zero_length=True)
+
+    @property
+    def bounding_radius(self) -> float:
+        """Half the length plus the radius [m]."""
+        return self.length / 2 + self.radius
+
+    @property
+    def geometry_key(self) -> tuple:
+        """``("capsule", radius, length)``."""
+        return ("capsule", self.radius, self.length)
+
+    def moved_to(self, center: np.ndarray, rotation: np.ndarray | None = None) -> Capsule:
+        """The same capsule at a new centre [m] (and orientation, if given)."""
+        return Capsule(center, self.radius, self.length, self.rotation if rotation is None else rotation, self.velocity)
+
+    def with_velocity(self, velocity: np.ndarray) -> Capsule:
+        """The same capsule moving at ``velocity`` [m/s]."""
+        return Capsule(self.center, self.radius, self.length, self.rotation, velocity)
+
+    def __repr__(self) -> str:
+        return f"Capsule(center=({_center_text(self.center)}), radius={self.radius:.3f}, length={self.length:.3f})"
+
+
+@dataclass(frozen=True, eq=False)
+class Cylinder:
+    """A solid cylinder of ``radius`` and ``length`` along its own z axis, centred on ``center``.
+
+    Attributes:
+        center: Centre in the base frame [m], shape (3,).
+        radius: Radius [m], > 0.
+        length: Length along the axis [m], > 0.
+        rotation: The cylinder's axes in the base frame, 3x3; its axis is the third column.
+        velocity: Linear velocity [m/s], shape (3,).
+    """
+
+    center: np.ndarray
+    radius: float
+    length: float
+    rotation: np.ndarray = field(default_factory=lambda: _IDENTITY)
+    velocity: np.ndarray = field(default_factory=_zero)
+
+    def __post_init__(self) -> None:
+        _axial_init(self, "Cylinder", allow_zero_length=False)
+
+    @property
+    def bounding_radius(self) -> float:
+        """The distance from the centre to a rim [m]."""
+        return math.hypot(self.radius, self.length / 2)
+
+    @property
+    def geometry_key(self) -> tuple:
+        """``("cylinder", radius, length)``."""
+        return ("cylinder", self.radius, self.length)
+
+    def moved_to(self, center: np.ndarray, rotation: np.ndarray | None = None) -> Cylinder:
+        """The same cylinder at a new centre [m] (and orientation, if given)."""
+        rot = self.rotation if rotation is None else rotation
+        return Cylinder(center, self.radius, self.length, rot, self.velocity)
+
+    def with_velocity(self, velocity: np.ndarray) -> Cylinder:
+        """The same cylinder moving at ``velocity`` [m/s]."""
+        return Cylinder(self.center, self.radius, self.length, self.rotation, velocity)
+
+    def __repr__(self) -> str:
+        return f"Cylinder(center=({_center_text(self.center)}), radius={self.radius:.3f}, length={self.length:.3f})"
+
+
+def _axial_init(shape: Capsule | Cylinder, kind: str, allow_zero_length: bool) -> None:
+    object.__setattr__(shape, "center", _frozen(_validate.vector(shape.center, 3, f"{kind}.center").copy()))
+    object.__setattr__(shape, "radius", _validate.positive(shape.radius, f"{kind}.radius"))
+    length = float(_validate.vector([shape.length], 1, f"{kind}.length")[0])
+    if length < 0 or (length == 0 and not allow_zero_length):
+        need = ">= 0" if allow_zero_length else "> 0"
+        raise InvalidInputError(f"{kind}.length must be {need}. Got: {length}")
+    object.__setattr__(shape, "length", length)
+    object.__setattr__(shape, "rotation", _rotation(shape.rotation, f"{kind}.rotation"))
+    object.__setattr__(shape, "velocity", _velocity(shape.velocity, f"{kind}.velocity"))
+
+
+@dataclass(frozen=True, eq=False)
+class ConvexMesh:
+    """The convex hull of ``vertices`` (in the shape's own frame), placed at ``center`` with ``rotation``.
+
+    The hull is computed on construction (Coal's, through Qhull): :attr:`vertices` keeps only the hull's
+    corners and :attr:`faces` its triangles (indices into :attr:`vertices`, outward by the right-hand rule).
+    A non-convex part is covered by its hull, which holds it: the filter keeps clearance to the hull. Load
+    one from an STL, OBJ, PLY or DAE file with :meth:`from_file`.
+
+    Attributes:
+        vertices: Points in the shape's frame [m], shape (n, 3), n >= 4, not all in one plane.
+        center: Origin of the shape's frame in the base frame [m], shape (3,).
+        rotation: The shape's axes in the base frame, 3x3.
+        velocity: Linear velocity [m/s], shape (3,).
+        faces: The hull's triangles, shape (m, 3) (computed).
+    """
+
+    vertices: np.ndarray
+    center: np.ndarray = field(default_factory=_zero)
+    rotation: np.ndarray = field(default_factory=lambda: _IDENTITY)
+    velocity: np.ndarray = field(default_factory=_zero)
+    faces: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        try:
+            points = np.asarray(self.vertices, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise InvalidInputError(f"ConvexMesh.vertices must be an (n, 3) array. Got: {self.vertices!r}") from exc
+        if points.ndim != 2 or points.shape[1] != 3 or points.shape[0] < 4 or not np.all(np.isfinite(points)):
+            raise InvalidInputError(
+                f"ConvexMesh.vertices must be a finite (n, 3) array with n >= 4. Got shape {points.shape}"
+            )
+        spread = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+        if spread[-1] < 1e-9 * max(spread[0], 1e-12):
+            raise InvalidInputError("ConvexMesh.vertices lie in one plane (or on a line): the hull has no volume")
+        hull_points, faces = convex_hull(points)
+        object.__setattr__(self, "vertices", _frozen(hull_points))
+        object.__setattr__(self, "faces", _frozen(faces))
+        object.__setattr__(self, "center", _frozen(_validate.vector(self.center, 3, "ConvexMesh.center").copy()))
+        object.__setattr__(self, "rotation", _rotation(self.rotation, "ConvexMesh.rotation"))
+        object.__setattr__(self, "velocity", _velocity(self.velocity, "ConvexMesh.velocity"))
+
+    @classmethod
+    def from_file(
+        cls,
+        path: str | Path,
+        scale: float = 1.0,
+        center: np.ndarray | None = None,
+        rotation: np.ndarray | None = None,
+        velocity: np.ndarray | None = None,
+    ) -> ConvexMesh:
+        """The hull of a mesh file's vertices (any format Coal's loader reads: STL, OBJ, PLY, DAE ...), in
+        the file's units times ``scale`` (e.g. 0.001 for a CAD file in millimetres)."""
+        import coal
+
+        file = Path(path)
+        if not file.is_file():
+            raise InvalidInputError(f"mesh file {str(file)!r} does not exist")
+        scale = _validate.positive(scale, "scale")
+        try:
+            mesh = coal.MeshLoader().load(str(file), np.full(3, scale))
+        except Exception as exc:  # Coal raises its own error types for a file it cannot parse
+            raise InvalidInputError(f"mesh file {str(file)!r} could not be read: {exc}") from exc
+        vertices = np.array(mesh.vertices(), dtype=np.float64).reshape(-1, 3)
+        return cls(
+            vertices,
+            np.zeros(3) if center is None else center,
+            _IDENTITY if rotation is None else rotation,
+            np.zeros(3) if velocity is None else velocity,
+        )
+
+    @property
+    def bounding_radius(self) -> float:
+        """The farthest hull corner from ``center`` [m]."""
+        return float(np.max(np.linalg.norm(self.vertices, axis=1)))
+
+    @property
+    def geometry_key(self) -> tuple:
+        """``("mesh", id of the vertex array)``: two meshes share a key when one was moved from the other."""
+        return ("mesh", id(self.vertices))
+
+    def moved_to(self, center: np.ndarray, rotation: np.ndarray | None = None) -> ConvexMesh:
+        """The same hull at a new centre [m] (and orientation, if given); it shares the vertex array."""
+        return _replace_mesh(self, center, self.rotation if rotation is None else rotation, self.velocity)
+
+    def with_velocity(self, velocity: np.ndarray) -> ConvexMesh:
+        """The same hull moving at ``velocity`` [m/s]."""
+        return _replace_mesh(self, self.center, self.rotation, velocity)
+
+    def __repr__(self) -> str:
+        return f"ConvexMesh(center=({_center_text(self.center)}), vertices={len(self.vertices)})"
+
+
+def _replace_mesh(mesh: ConvexMesh, center: object, rotation: object, velocity: object) -> ConvexMesh:
+    """A copy of ``mesh`` with a new pose and velocity that shares its (already convex) vertices and faces."""
+    out = object.__new__(ConvexMesh)
+    object.__setattr__(out, "vertices", mesh.vertices)
+    object.__setattr__(out, "faces", mesh.faces)
+    object.__setattr__(out, "center", _frozen(_validate.vector(center, 3, "ConvexMesh.center").copy()))
+    object.__setattr__(out, "rotation", _rotation(rotation, "ConvexMesh.rotation"))
+    object.__setattr__(out, "velocity", _velocity(velocity, "ConvexMesh.velocity"))
+    return out
+
+
+def convex_hull(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The convex hull of ``points`` (n, 3) as (corners (k, 3), outward triangles (m, 3) into the corners),
+    computed by Coal (Qhull)."""
+    import coal
+
+    cloud = coal.StdVec_Vec3s()
+    for p in points:
+        cloud.append(p)
+    hull = coal.Convex.convexHull(cloud, True, None)
+    corners = np.array(hull.points(), dtype=np.float64).reshape(-1, 3)
+    faces = np.array(
+        [[tri[0], tri[1], tri[2]] for tri in (hull.polygons(i) for i in range(hull.num_polygons))], dtype=np.int64
+    ).reshape(-1, 3)
+    # Orient every triangle outward: its normal points away from the hull's centroid.
+    mid = corners.mean(axis=0)
+    a, b, c = corners[faces[:, 0]], corners[faces[:, 1]], corners[faces[:, 2]]
+    inward = np.einsum("ij,ij->i", np.cross(b - a, c - a), a - mid) < 0
+    faces[inward] = faces[inward][:, ::-1]
+    return corners, faces
 
 
 @dataclass(frozen=True, eq=False)
 class HalfSpace:
-    """The solid ``{x : normal . x <= offset}`` [m], e.g. a table whose top is the plane ``z = height``.
+    """The solid ``{x : normal . x <= offset}`` [m], e.g. a table whose top is the plane ``z = height``, or
+    a wall.
 
     Attributes:
         normal: Outward unit normal of the boundary plane, shape (3,); normalised on construction.
         offset: Signed distance of the plane from the origin along ``normal`` [m].
+        velocity: Linear velocity [m/s], shape (3,) (an obstacle's; the table does not move).
     """
 
     normal: np.ndarray
     offset: float = 0.0
+    velocity: np.ndarray = field(default_factory=_zero)
 
     def __post_init__(self) -> None:
         n = _validate.vector(self.normal, 3, "HalfSpace.normal")
         norm = float(np.linalg.norm(n))
         if norm < 1e-9:
             raise InvalidInputError(f"HalfSpace.normal must be non-zero. Got: {n.tolist()}")
-        object.__setattr__(self, "normal", _frozen(n / norm))
+        object.__setattr__(self, "normal", _frozen(n.copy() if norm == 1.0 else n / norm))
         object.__setattr__(self, "offset", float(_validate.vector([self.offset], 1, "HalfSpace.offset")[0]))
+        object.__setattr__(self, "velocity", _velocity(self.velocity, "HalfSpace.velocity"))
 
     @classmethod
     def table_top(cls, height: float = 0.0) -> HalfSpace:
@@ -72,3 +413,114 @@ class HalfSpace:
     def signed_distance(self, point: np.ndarray) -> float:
         """Distance of ``point`` [m] above the boundary (negative inside the solid)."""
         return float(self.normal @ np.asarray(point, dtype=float) - self.offset)
+
+    @property
+    def center(self) -> np.ndarray:
+        """The point of the boundary plane nearest the origin [m]."""
+        return self.normal * self.offset
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """The identity (Coal places a half-space by its normal and offset)."""
+        return _IDENTITY
+
+    @property
+    def bounding_radius(self) -> float:
+        """``inf``: a half-space is unbounded."""
+        return math.inf
+
+    @property
+    def geometry_key(self) -> tuple:
+        """``("halfspace", *normal, offset)``: moving a half-space changes its geometry."""
+        return ("halfspace", *self.normal.tolist(), self.offset)
+
+    def moved_to(self, center: np.ndarray, rotation: np.ndarray | None = None) -> HalfSpace:
+        """The half-space whose boundary passes through ``center`` [m], with the same normal."""
+        point = _validate.vector(center, 3, "HalfSpace.center")
+        return HalfSpace(self.normal, float(self.normal @ point), self.velocity)
+
+    def with_velocity(self, velocity: np.ndarray) -> HalfSpace:
+        """The same half-space moving at ``velocity`` [m/s]."""
+        return HalfSpace(self.normal, self.offset, velocity)
+
+
+#: Any obstacle shape.
+Obstacle = Union[Sphere, Box, Capsule, Cylinder, ConvexMesh, HalfSpace]  # noqa: UP007 (isinstance needs it)
+
+#: The obstacle classes, for ``isinstance`` checks.
+OBSTACLE_TYPES: tuple[type, ...] = (Sphere, Box, Capsule, Cylinder, ConvexMesh, HalfSpace)
+
+
+def check_obstacles(obstacles: object, name: str = "obstacles") -> tuple[Obstacle, ...]:
+    """``obstacles`` as a tuple of shapes, or :class:`InvalidInputError` naming the first that is not one."""
+    out = tuple(obstacles)  # type: ignore[call-overload]
+    for i, obs in enumerate(out):
+        if not isinstance(obs, OBSTACLE_TYPES):
+            known = ", ".join(t.__name__ for t in OBSTACLE_TYPES)
+            raise InvalidInputError(f"{name}[{i}] must be an obstacle shape ({known}). Got: {type(obs).__name__}")
+    return out
+
+
+#: Each shape's name in :func:`shape_to_dict`'s ``"type"`` (and in cell files).
+SHAPE_NAMES: dict[type, str] = {
+    Sphere: "sphere",
+    Box: "box",
+    Capsule: "capsule",
+    Cylinder: "cylinder",
+    ConvexMesh: "mesh",
+    HalfSpace: "halfspace",
+}
+
+
+def shape_to_dict(obstacle: Obstacle) -> dict:
+    """An obstacle as plain JSON-able data: ``type`` (:data:`SHAPE_NAMES`), its dimensions, ``center``,
+    ``rotation`` (3x3 rows, left out when it is the identity) and ``velocity`` [m, m/s];
+    :func:`shape_from_dict` reads it back."""
+    kind = SHAPE_NAMES[type(obstacle)]
+    out: dict = {"type": kind}
+    if isinstance(obstacle, HalfSpace):
+        out.update(normal=obstacle.normal.tolist(), offset=obstacle.offset)
+    else:
+        out["center"] = obstacle.center.tolist()
+        if isinstance(obstacle, Sphere):
+            out["radius"] = obstacle.radius
+        elif isinstance(obstacle, Box):
+            out["size"] = obstacle.size.tolist()
+        elif isinstance(obstacle, Capsule | Cylinder):
+            out.update(radius=obstacle.radius, length=obstacle.length)
+        else:
+            out["vertices"] = obstacle.vertices.tolist()
+        if obstacle.rotation is not _IDENTITY and not np.array_equal(obstacle.rotation, _IDENTITY):
+            out["rotation"] = obstacle.rotation.tolist()
+    out["velocity"] = obstacle.velocity.tolist()
+    return out
+
+
+def shape_from_dict(data: dict) -> Obstacle:
+    """The obstacle :func:`shape_to_dict` wrote; without ``"type"``, a sphere (``center``, ``radius``).
+
+    Raises :class:`InvalidInputError` for an unknown type, a missing or unknown key, or bad dimensions.
+    """
+    if not isinstance(data, dict):
+        raise InvalidInputError(f"an obstacle must be a table of its type and dimensions. Got: {data!r}")
+    fields = dict(data)
+    kind = fields.pop("type", "sphere")
+    makers = {
+        "sphere": (Sphere, ("center", "radius"), ("velocity",)),
+        "box": (Box, ("center", "size"), ("rotation", "velocity")),
+        "capsule": (Capsule, ("center", "radius", "length"), ("rotation", "velocity")),
+        "cylinder": (Cylinder, ("center", "radius", "length"), ("rotation", "velocity")),
+        "mesh": (ConvexMesh, ("vertices",), ("center", "rotation", "velocity")),
+        "halfspace": (HalfSpace, ("normal", "offset"), ("velocity",)),
+    }
+    if kind not in makers:
+        raise InvalidInputError(f"unknown obstacle type {kind!r}; known: {', '.join(makers)}")
+    cls, required, optional = makers[kind]
+    missing = [k for k in required if k not in fields]
+    unknown = sorted(set(fields) - set(required) - set(optional))
+    if missing or unknown:
+        raise InvalidInputError(
+            f"a {kind} needs {', '.join(required)} (optional: {', '.join(optional)}); "
+            + (f"missing {', '.join(missing)}" if missing else f"unknown {', '.join(unknown)}")
+        )
+    return cls(**fields)
