@@ -30,8 +30,10 @@ from typing import Any
 import numpy as np
 
 from ippo_ctrl.control import Controller, ControllerConfig
+from ippo_ctrl.exceptions import InvalidInputError
 from ippo_ctrl.scene.motion import ObstacleMotion, approaching_obstacle
 from ippo_ctrl.scene.sampling import Scene
+from ippo_ctrl.scene.shapes import Box, Capsule, ConvexMesh, Cylinder, HalfSpace, Obstacle, Sphere, shape_to_dict
 from ippo_ctrl.sim.closed_loop import ClosedLoop, ClosedLoopConfig, EpisodeResult, scene_for_seed
 
 POLICY = "ur5e_reach_obstacles"
@@ -75,10 +77,80 @@ def _summary(results: list[EpisodeResult], mode: str) -> str:
     )
 
 
-def _circle(ax: Any, center: tuple[float, float], radius: float, **kwargs: Any) -> None:
+#: Points per rim of a cylinder (and per cap outline of a capsule) in the figure's outlines.
+OUTLINE_POINTS = 48
+
+
+def hull_2d(points: np.ndarray) -> np.ndarray:
+    """The convex hull of 2-D ``points`` (n, 2), its corners counter-clockwise (k, 2) (Andrew's monotone
+    chain)."""
+    pts = np.unique(np.asarray(points, dtype=float), axis=0)  # sorted by x, then y
+    if len(pts) < 3:
+        return pts
+
+    def turn(o: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+        """The z component of ``(a - o) x (b - o)``: positive for a counter-clockwise turn."""
+        return float((a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]))
+
+    def half(rows: np.ndarray) -> list[np.ndarray]:
+        chain: list[np.ndarray] = []
+        for r in rows:
+            while len(chain) >= 2 and turn(chain[-2], chain[-1], r) <= 0:
+                chain.pop()
+            chain.append(r)
+        return chain
+
+    lower, upper = half(pts), half(pts[::-1])
+    return np.array(lower[:-1] + upper[:-1])
+
+
+def projected_outline(obstacle: Obstacle, i: int, j: int) -> np.ndarray:
+    """The outline of a bounded obstacle seen along the third base axis: the convex hull (k, 2) [m] of its
+    projection on base coordinates ``i`` and ``j`` (a box's or a mesh's corners, a cylinder's rims, a
+    capsule's or a sphere's discs, sampled at :data:`OUTLINE_POINTS` per circle)."""
+    if isinstance(obstacle, HalfSpace):
+        raise InvalidInputError("a half-space has no outline (it is unbounded)")
+    angles = np.linspace(0.0, 2 * np.pi, OUTLINE_POINTS, endpoint=False)
+    circle = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    rotation, center = np.asarray(obstacle.rotation), np.asarray(obstacle.center)
+    if isinstance(obstacle, Sphere | Capsule):
+        # A sphere projects to a disc of its radius, so a capsule to the hull of its caps' discs.
+        half = obstacle.length / 2 if isinstance(obstacle, Capsule) else 0.0
+        ends = center + np.outer([-half, half], rotation[:, 2])
+        points = np.concatenate([end[[i, j]] + obstacle.radius * circle for end in ends])
+        return hull_2d(points)
+    if isinstance(obstacle, Box):
+        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+        local = signs * (obstacle.size / 2)
+    elif isinstance(obstacle, Cylinder):
+        rim = obstacle.radius * np.concatenate([circle, np.zeros((OUTLINE_POINTS, 1))], axis=1)
+        axis = np.array([0.0, 0.0, obstacle.length / 2])
+        local = np.concatenate([rim - axis, rim + axis])
+    elif isinstance(obstacle, ConvexMesh):
+        local = obstacle.vertices
+    else:
+        raise InvalidInputError(f"not an obstacle shape: {type(obstacle).__name__}")
+    return hull_2d((center + local @ rotation.T)[:, [i, j]])
+
+
+def _draw_obstacle(ax: Any, obstacle: Obstacle, i: int, j: int, depth: float, **style: Any) -> None:
+    """An obstacle in the view of base coordinates ``i``, ``j``: a bounded one as its projected outline, a
+    half-space as its boundary's line in the plane where the third coordinate is ``depth`` [m] (nothing when
+    its boundary is parallel to the view)."""
     import matplotlib.patches as patches
 
-    ax.add_patch(patches.Circle(center, radius, **kwargs))
+    if isinstance(obstacle, HalfSpace):
+        k = 3 - i - j
+        n = obstacle.normal[[i, j]]
+        if float(n @ n) < 1e-12:
+            return
+        foot = n * (obstacle.offset - obstacle.normal[k] * depth) / float(n @ n)
+        ax.axline(tuple(foot), tuple(foot + np.array([-n[1], n[0]])), color=style.get("fc"), ls="--", lw=1.2)
+        return
+    if isinstance(obstacle, Sphere):
+        ax.add_patch(patches.Circle(tuple(obstacle.center[[i, j]]), obstacle.radius, **style))
+        return
+    ax.add_patch(patches.Polygon(projected_outline(obstacle, i, j), closed=True, **style))
 
 
 def plot(results: list[EpisodeResult], scenes: list[Scene], path: Path, speed_limit: np.ndarray) -> None:
@@ -100,15 +172,16 @@ def plot(results: list[EpisodeResult], scenes: list[Scene], path: Path, speed_li
             ax.plot(tr.tcp_m[::every, i], tr.tcp_m[::every, j], color=color, lw=1.5, label=label)
             ax.plot(*scene.target[[i, j]], marker="*", ms=14, color=color, mec="k")
             ax.plot(tr.tcp_m[0, i], tr.tcp_m[0, j], marker="o", ms=4, color=color)
+            depth = float(scene.target[3 - i - j])
             for m, obs in enumerate(scene.obstacles):
                 moving = r.moving and m == len(scene.obstacles) - 1
                 if moving:
                     path_ij = tr.obstacle_centers[:, m][:, [i, j]]
                     ax.plot(path_ij[:, 0], path_ij[:, 1], ls=":", color=color)
-                    center = path_ij[-1]
+                    shown = obs.moved_to(tr.obstacle_centers[-1, m])  # where it ended
                 else:
-                    center = obs.center[[i, j]]
-                _circle(ax, tuple(center), obs.radius, fc=color, alpha=0.35, ec="k", lw=0.8)
+                    shown = obs
+                _draw_obstacle(ax, shown, i, j, depth, fc=color, alpha=0.35, ec="k", lw=0.8)
         t = tr.t_s[::every]
         axes[1, 0].semilogy(t, np.maximum(1e3 * tr.error_m[::every], 1e-4), color=color, label=label)
         axes[1, 1].plot(t, 1e3 * np.minimum(tr.clearance_m[::every], 200.0), color=color, label=label)
@@ -116,7 +189,7 @@ def plot(results: list[EpisodeResult], scenes: list[Scene], path: Path, speed_li
         axes[1, 1].plot(t, 1e3 * np.where(np.isfinite(sim), sim, np.nan), color=color, ls="--", lw=0.8)
         axes[1, 2].plot(t, np.abs(tr.qd[::every]).max(axis=1), color=color, label=label)
     for ax, _, title, xlabel, ylabel in views:
-        ax.set(title=f"TCP paths, {title} (stars: targets, discs: obstacles)", xlabel=xlabel, ylabel=ylabel)
+        ax.set(title=f"TCP paths, {title} (stars: targets, shaded: obstacles)", xlabel=xlabel, ylabel=ylabel)
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=8, loc="best")
@@ -221,7 +294,7 @@ def run(
             {
                 **r.to_dict(),
                 "target": scene.target.tolist(),
-                "obstacles": [{"center": o.center.tolist(), "radius": o.radius} for o in scene.obstacles],
+                "obstacles": [shape_to_dict(o) for o in scene.obstacles],
             }
             for r, (_, scene, _) in zip(results, jobs, strict=True)
         ],

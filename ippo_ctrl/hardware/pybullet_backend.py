@@ -1,6 +1,6 @@
 """A simulated arm in PyBullet behind the :class:`Backend` interface, for closed-loop tests of the loop.
 
-The world is :class:`ippo_ctrl.sim.PyBulletSim` (robot, table, target marker, obstacle spheres) with one
+The world is :class:`ippo_ctrl.sim.PyBulletSim` (robot, table, target marker, obstacles of any shape) with one
 physics step of the control period (``SimConfig(time_step_s=dt_s)``, as :mod:`ippo_ctrl.sim.closed_loop` runs
 it). :meth:`PyBulletBackend.send` sets the joint position targets (PyBullet's ``POSITION_CONTROL`` on
 ``command.q``, effort limits as forces, gains 1: each motor asks for the velocity that lands on the command
@@ -30,7 +30,7 @@ from ippo_ctrl.hardware.backend import Backend, BackendHealth, brake_step
 from ippo_ctrl.hardware.errors import BackendError, ConnectionLostError
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.scene.sampling import START_Q
-from ippo_ctrl.scene.shapes import Sphere
+from ippo_ctrl.scene.shapes import Obstacle
 
 if TYPE_CHECKING:
     from ippo_ctrl.sim import PyBulletSim
@@ -46,7 +46,7 @@ class PyBulletBackend(Backend):
         solver_iterations: PyBullet constraint-solver iterations per step.
         stop_deceleration_rad_s2: Deceleration of the arm's own stop [rad/s^2].
         target: Target marker position [m] (visual only), or ``None``.
-        obstacles: Obstacle spheres placed in the world (they collide with the arm).
+        obstacles: Obstacles placed in the world (:mod:`ippo_ctrl.scene.shapes`; they collide with the arm).
     """
 
     def __init__(
@@ -57,7 +57,7 @@ class PyBulletBackend(Backend):
         solver_iterations: int = 50,
         stop_deceleration_rad_s2: float = 8.0,
         target: Sequence[float] | None = None,
-        obstacles: Sequence[Sphere] = (),
+        obstacles: Sequence[Obstacle] = (),
     ) -> None:
         if not (isinstance(dt_s, int | float) and math.isfinite(dt_s) and dt_s > 0):
             raise ConfigurationError(f"dt_s must be a finite number > 0 [s]. Got: {dt_s!r}")
@@ -85,8 +85,8 @@ class PyBulletBackend(Backend):
             raise ConnectionLostError("PyBulletBackend is not connected (call connect() first)")
         return self._sim
 
-    def set_scene(self, target: Sequence[float] | None, obstacles: Sequence[Sphere]) -> None:
-        """Place the target marker [m] and the obstacle spheres (now, or at connect)."""
+    def set_scene(self, target: Sequence[float] | None, obstacles: Sequence[Obstacle]) -> None:
+        """Place the target marker [m] and the obstacles (now, or at connect)."""
         self._target = None if target is None else np.asarray(target, dtype=float)
         self._obstacles = tuple(obstacles)
         if self._sim is not None and not self._sim.closed:

@@ -1,6 +1,6 @@
 """The Controller in closed loop with a simulated arm: PyBullet physics at the controller's 2 ms cycle.
 
-One episode (:meth:`ClosedLoop.run`) on one scene (a target and obstacle spheres, e.g.
+One episode (:meth:`ClosedLoop.run`) on one scene (a target and obstacles of any shape, e.g.
 :func:`scene_for_seed`, which draws exactly the scene ``gym.make(env_id).reset(seed=seed)`` draws):
 
 1. the simulated arm is reset to the start pose (:data:`ippo_ctrl.scene.sampling.START_Q`), the controller is reset and
@@ -58,7 +58,7 @@ from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.scene.motion import ObstacleMotion
 from ippo_ctrl.scene.sampling import START_Q, Scene, SceneSampler
-from ippo_ctrl.scene.shapes import Sphere
+from ippo_ctrl.scene.shapes import Obstacle
 from ippo_ctrl.sim import PyBulletSim, SimConfig
 from ippo_ctrl.sim.episode_record import episode_info, sim_row
 
@@ -136,7 +136,8 @@ class Trace:
         tracking_gap_rad: ``max |q - q_cmd|`` over the joints [rad], (n,).
         latency_s: Time of ``Controller.step`` [s], (n,).
         status: The command's status, (n,).
-        obstacle_centers: Obstacle centres [m], (n, n_obstacles, 3).
+        obstacle_centers: Obstacle centres [m] (a half-space's: its boundary's point nearest the origin),
+            (n, n_obstacles, 3).
     """
 
     t_s: np.ndarray
@@ -189,7 +190,7 @@ class TraceRecorder:
         command: JointCommand,
         tcp_m: np.ndarray,
         latency_s: float,
-        obstacles: Sequence[Sphere],
+        obstacles: Sequence[Obstacle],
     ) -> None:
         """Row ``k``: the measured state after cycle ``k``, its command, the TCP [m] at ``q`` and the step time."""
         self.q[k], self.qd[k], self.q_cmd[k], self.tcp_m[k] = q, qd, command.q, tcp_m

@@ -12,6 +12,7 @@ import numpy as np
 
 from ippo_ctrl.control import Controller
 from ippo_ctrl.scene.sampling import Scene
+from ippo_ctrl.scene.shapes import shape_to_dict
 
 #: The :class:`~ippo_ctrl.sim.closed_loop.Trace` columns of ``/sim`` besides the measured ``q`` and ``qd``.
 SIM_ROW = ("tcp_m", "error_m", "sim_obstacle_clearance_m", "sim_table_clearance_m", "contact", "tracking_gap_rad")
@@ -26,7 +27,8 @@ def episode_info(
     moving: bool,
     start_contact: bool,
 ) -> dict[str, Any]:
-    """The settings of an episode of ``cycles`` cycles of ``controller`` on ``scene`` (JSON-ready)."""
+    """The settings of an episode of ``cycles`` cycles of ``controller`` on ``scene`` (JSON-ready; each
+    obstacle as :func:`~ippo_ctrl.scene.shapes.shape_to_dict` writes it)."""
     robot = controller.robot
     return {
         "seed": seed,
@@ -35,7 +37,7 @@ def episode_info(
         "dt_s": controller.dt_s,
         "cycles": cycles,
         "target": scene.target.tolist(),
-        "obstacles": [{"center": o.center.tolist(), "radius": o.radius} for o in scene.obstacles],
+        "obstacles": [shape_to_dict(o) for o in scene.obstacles],
         "start_contact": bool(start_contact),
         "thresholds_mm": list(thresholds_mm),
         "tracking_tolerance_rad": controller.config.tracking_tolerance_rad,

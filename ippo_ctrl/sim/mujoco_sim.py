@@ -9,8 +9,10 @@ The model is built programmatically from the URDF (no hand-written MJCF to drift
 * a 2 ms timestep (the controller's cycle), gravity along -z, the ``implicitfast`` integrator (the actuators'
   damping is integrated implicitly, so stiff servos are stable at 2 ms);
 * :class:`~ippo_ctrl.sim.PyBulletSim`'s world: a table, the plane ``z = 0`` (MuJoCo's planes collide as the
-  half-space below them, the table of :class:`ippo_ctrl.robot.CollisionModel`), and static obstacle spheres
-  (mocap bodies; :meth:`MuJoCoSim.set_obstacles`);
+  half-space below them, the table of :class:`ippo_ctrl.robot.CollisionModel`), and static obstacles, one
+  mocap body each (:meth:`MuJoCoSim.set_obstacles`) holding a geom of the obstacle's shape
+  (:func:`add_obstacle_geom`): a sphere, box, capsule or cylinder of the same size, a convex mesh as a mesh
+  asset of its hull, a half-space as a plane;
 * contacts for the pairs Coal and PyBullet check and no others: every robot geom against every obstacle, the
   robot's geoms but those of its ``collision_layout.table_exempt`` links against the table
   (``contype``/``conaffinity`` bits), and the self pairs of ``collision_layout.self_pairs`` (explicit contact
@@ -56,8 +58,9 @@ from ippo_ctrl.exceptions import ConfigurationError
 from ippo_ctrl.hardware.mock import ServoResponse
 from ippo_ctrl.robot.geometry import CollisionLayout
 from ippo_ctrl.robot.model import RobotModel
-from ippo_ctrl.scene.shapes import Sphere
-from ippo_ctrl.sim.pybullet_sim import Clearances, Contacts, SimError
+from ippo_ctrl.scene.shapes import Box, Capsule, ConvexMesh, Cylinder, HalfSpace, Obstacle, Sphere, check_obstacles
+from ippo_ctrl.sim.pybullet_sim import Clearances, Contacts, SimError, body_key
+from ippo_ctrl.sim.pybullet_sim import obstacle_pose as pybullet_pose
 
 #: What the URDF importer is told: keep every link a body, drop the visuals.
 _COMPILER = '<mujoco><compiler fusestatic="false" discardvisual="true" balanceinertia="true"/></mujoco>'
@@ -133,12 +136,13 @@ class MuJoCoSimConfig:
 
 
 def build_spec(
-    robot: RobotModel, config: MuJoCoSimConfig = MuJoCoSimConfig(), obstacle_radii: Sequence[float] = ()
+    robot: RobotModel, config: MuJoCoSimConfig = MuJoCoSimConfig(), obstacles: Sequence[Obstacle] = ()
 ) -> mujoco.MjSpec:
     """The MuJoCo specification of ``robot``'s URDF with the servos, timestep, gravity and options of
-    ``config``, the table and one obstacle sphere per radius of ``obstacle_radii`` [m] (mocap bodies
-    ``obstacle_<i>`` at the origin), contacts as in the module docstring (not compiled:
-    :meth:`mujoco.MjSpec.compile` gives the model)."""
+    ``config``, the table and one mocap body ``obstacle_<i>`` with a geom ``obstacle_<i>`` of the shape of each
+    of ``obstacles`` (:func:`add_obstacle_geom`; the bodies at the origin: :meth:`MuJoCoSim.set_obstacles`
+    places them), contacts as in the module docstring (not compiled: :meth:`mujoco.MjSpec.compile` gives the
+    model)."""
     try:
         text = robot.urdf_path.read_text()
     except OSError as exc:
@@ -174,11 +178,51 @@ def build_spec(
             act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
             act.forcerange = [-effort, effort]
             act.ctrllimited = mujoco.mjtLimited.mjLIMITED_FALSE
-    _add_world(spec, robot.collision_layout, obstacle_radii)
+    _add_world(spec, robot.collision_layout, check_obstacles(obstacles))
     return spec
 
 
-def _add_world(spec: mujoco.MjSpec, layout: CollisionLayout, obstacle_radii: Sequence[float]) -> None:
+def add_obstacle_geom(spec: mujoco.MjSpec, body: mujoco.MjsBody, obstacle: Obstacle, name: str) -> mujoco.MjsGeom:
+    """A geom ``name`` of ``obstacle``'s shape in ``body``, in the obstacle's own frame (the body's pose is the
+    obstacle's: :func:`obstacle_pose`).
+
+    MuJoCo's sizes: a sphere's radius, a box's half sizes, a capsule's radius and half the length of its
+    segment, a cylinder's radius and half its length. A convex mesh is a mesh asset ``name`` of its hull
+    (vertices and outward faces; MuJoCo collides with the hull of a mesh); a half-space a plane whose normal
+    is the body's z axis (MuJoCo's planes collide as the solid below them).
+    """
+    geom = body.add_geom()
+    geom.name = name
+    if isinstance(obstacle, Sphere):
+        geom.type, geom.size = mujoco.mjtGeom.mjGEOM_SPHERE, [obstacle.radius, 0.0, 0.0]
+    elif isinstance(obstacle, Box):
+        geom.type, geom.size = mujoco.mjtGeom.mjGEOM_BOX, (obstacle.size / 2).tolist()
+    elif isinstance(obstacle, Capsule):
+        geom.type, geom.size = mujoco.mjtGeom.mjGEOM_CAPSULE, [obstacle.radius, obstacle.length / 2, 0.0]
+    elif isinstance(obstacle, Cylinder):
+        geom.type, geom.size = mujoco.mjtGeom.mjGEOM_CYLINDER, [obstacle.radius, obstacle.length / 2, 0.0]
+    elif isinstance(obstacle, ConvexMesh):
+        mesh = spec.add_mesh()
+        mesh.name = name
+        mesh.uservert = obstacle.vertices.ravel().tolist()
+        mesh.userface = obstacle.faces.ravel().tolist()
+        geom.type, geom.meshname = mujoco.mjtGeom.mjGEOM_MESH, name
+    elif isinstance(obstacle, HalfSpace):
+        geom.type, geom.size = mujoco.mjtGeom.mjGEOM_PLANE, [1.0, 1.0, 0.1]
+    else:
+        raise ConfigurationError(f"MuJoCoSim has no geom for {type(obstacle).__name__}")
+    return geom
+
+
+def obstacle_pose(obstacle: Obstacle) -> tuple[np.ndarray, np.ndarray]:
+    """An obstacle body's position [m] and orientation (quaternion w, x, y, z, MuJoCo's order): its ``center``
+    and ``rotation``; for a half-space the point of its boundary nearest the origin, turned so that the body's
+    z axis is the outward normal."""
+    position, (x, y, z, w) = pybullet_pose(obstacle)
+    return np.array(position), np.array([w, x, y, z])
+
+
+def _add_world(spec: mujoco.MjSpec, layout: CollisionLayout, obstacles: tuple[Obstacle, ...]) -> None:
     """The contact bits of the robot's geoms, the self pairs, the table and the obstacles (module docstring)."""
     by_link: dict[str, list[str]] = {}
     for body in spec.bodies:
@@ -197,13 +241,10 @@ def _add_world(spec: mujoco.MjSpec, layout: CollisionLayout, obstacle_radii: Seq
     table = world.add_geom()
     table.name, table.type, table.size = "table", mujoco.mjtGeom.mjGEOM_PLANE, [1.5, 1.5, 0.1]
     table.contype, table.conaffinity = 0, _TABLE_BIT
-    for i, radius in enumerate(obstacle_radii):
-        if not (math.isfinite(radius) and radius > 0.0):
-            raise ConfigurationError(f"obstacle_radii[{i}] must be a finite number > 0 [m]. Got: {radius!r}")
+    for i, obstacle in enumerate(obstacles):
         body = world.add_body()
         body.name, body.mocap = f"obstacle_{i}", True
-        geom = body.add_geom()
-        geom.name, geom.type, geom.size = f"obstacle_{i}", mujoco.mjtGeom.mjGEOM_SPHERE, [float(radius), 0.0, 0.0]
+        geom = add_obstacle_geom(spec, body, obstacle, f"obstacle_{i}")
         geom.contype, geom.conaffinity = 0, _TABLE_BIT | _EXEMPT_BIT
 
 
@@ -228,19 +269,20 @@ class MuJoCoSim:
         self.config = config
         self._pin_data = robot.model.createData()
         self._tcp_id = robot.model.getFrameId(robot.tcp_frame)
-        self._centers = np.zeros((0, 3))
         self._compile(())
+        self._keep_obstacles(())
         self.reset_joints(np.zeros(robot.nq))
 
-    def _compile(self, radii: tuple[float, ...]) -> None:
-        """Build and compile the world with obstacles of ``radii`` [m]; the joint state and the servo response's
-        state carry over (if there was a model before)."""
+    def _compile(self, obstacles: tuple[Obstacle, ...]) -> None:
+        """Build and compile the world with geoms of the shapes of ``obstacles`` (at the origin until
+        :meth:`_place_obstacles`); the joint state and the servo response's state carry over (if there was a
+        model before)."""
         robot = self.robot
-        self.spec = build_spec(robot, self.config, radii)
+        self.spec = build_spec(robot, self.config, obstacles)
         try:
             model: mujoco.MjModel = self.spec.compile()
         except ValueError as exc:
-            raise SimError(f"MuJoCo cannot compile {robot.urdf_path}: {exc}") from exc
+            raise SimError(f"MuJoCo cannot compile {robot.urdf_path} with obstacles {list(obstacles)}: {exc}") from exc
         data = mujoco.MjData(model)
         old = getattr(self, "data", None)
         if old is not None:
@@ -257,9 +299,10 @@ class MuJoCoSim:
         self._vel_ctrl = ids(mujoco.mjtObj.mjOBJ_ACTUATOR, [f"{n}_velocity" for n in robot.joint_names])
         #: Body index by name (URDF link names; ``world`` is the base's parent; ``obstacle_<i>``).
         self.body_index: dict[str, int] = {m.body(i).name: i for i in range(m.nbody)}
-        self._radii = radii
-        self._mocap = np.array([m.body_mocapid[self.body_index[f"obstacle_{i}"]] for i in range(len(radii))], int)
-        self._obstacle_geoms = ids(mujoco.mjtObj.mjOBJ_GEOM, [f"obstacle_{i}" for i in range(len(radii))])
+        n = len(obstacles)
+        self._keys = tuple(body_key(o) for o in obstacles)
+        self._mocap = np.array([m.body_mocapid[self.body_index[f"obstacle_{i}"]] for i in range(n)], int)
+        self._obstacle_geoms = ids(mujoco.mjtObj.mjOBJ_GEOM, [f"obstacle_{i}" for i in range(n)])
         self._table_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table")
         links = set(robot.link_names)
         self._robot_geoms = np.array([g for g in range(m.ngeom) if m.body(m.geom_bodyid[g]).name in links], int)
@@ -270,22 +313,36 @@ class MuJoCoSim:
 
     # -- scene ------------------------------------------------------------------------------------------------
 
-    def set_obstacles(self, obstacles: Sequence[Sphere]) -> None:
-        """Place static obstacle spheres; the model is rebuilt when their count or radii change (the joint
-        state carries over), else they are moved."""
-        obstacles = tuple(obstacles)
-        for i, obs in enumerate(obstacles):
-            if not isinstance(obs, Sphere):
-                raise ConfigurationError(f"obstacles[{i}] must be a Sphere. Got: {type(obs).__name__}")
-        radii = tuple(float(o.radius) for o in obstacles)
-        if radii != self._radii:
-            self._compile(radii)
-        self._centers = np.array([o.center for o in obstacles], dtype=float).reshape(-1, 3)
+    def set_obstacles(self, obstacles: Sequence[Obstacle]) -> None:
+        """Place static obstacles of any shape (:func:`add_obstacle_geom`). The model is rebuilt when their
+        count or geometry changes (``geometry_key``; any half-space is the same plane, placed by its pose), the
+        joint state carrying over; else their bodies are moved.
+
+        Raises:
+            InvalidInputError: An entry is not an obstacle shape.
+        """
+        obstacles = check_obstacles(obstacles)
+        if tuple(body_key(o) for o in obstacles) != self._keys:
+            self._compile(obstacles)
+        self._keep_obstacles(obstacles)
         self._place_obstacles()
+
+    def _keep_obstacles(self, obstacles: tuple[Obstacle, ...]) -> None:
+        """The obstacles' poses and bounds, for :meth:`_place_obstacles` and :meth:`clearances`."""
+        # Kept, also for a ConvexMesh's key (its vertex array's id, valid while the array lives).
+        self._obstacles = obstacles
+        poses = [obstacle_pose(o) for o in obstacles]
+        self._positions = np.array([pos for pos, _ in poses], dtype=float).reshape(-1, 3)
+        self._quaternions = np.array([quat for _, quat in poses], dtype=float).reshape(-1, 4)
+        self._halfspace = np.array([isinstance(o, HalfSpace) for o in obstacles], dtype=bool)
+        self._normals = np.array([getattr(o, "normal", np.zeros(3)) for o in obstacles], dtype=float).reshape(-1, 3)
+        self._offsets = np.array([getattr(o, "offset", 0.0) for o in obstacles], dtype=float)
+        self._bounds = np.array([0.0 if isinstance(o, HalfSpace) else o.bounding_radius for o in obstacles])
 
     def _place_obstacles(self) -> None:
         if self._mocap.size:
-            self.data.mocap_pos[self._mocap] = self._centers
+            self.data.mocap_pos[self._mocap] = self._positions
+            self.data.mocap_quat[self._mocap] = self._quaternions
         self._kinematics_stale = True
 
     # -- commanding -------------------------------------------------------------------------------------------
@@ -445,8 +502,12 @@ class MuJoCoSim:
             )
             return best if best < max_distance_m else math.inf
 
-        diff = centers[:, None, :] - self._centers[None, :, :]
-        gaps = np.sqrt(np.einsum("gok,gok->go", diff, diff)) - bounds[:, None] - np.asarray(self._radii)[None, :]
+        # A lower bound of each robot geom's distance to each obstacle: between bounding spheres, or for a
+        # half-space from the geom's bounding sphere to the plane.
+        diff = centers[:, None, :] - self._positions[None, :, :]
+        apart = np.sqrt(np.einsum("gok,gok->go", diff, diff)) - self._bounds[None, :]
+        above = centers @ self._normals.T - self._offsets[None, :]
+        gaps = np.where(self._halfspace[None, :], above, apart) - bounds[:, None]
         near = gaps <= max_distance_m
         obstacles = tuple(nearest(robot[near[:, i]], int(geom)) for i, geom in enumerate(self._obstacle_geoms))
         checked = self._table_checked

@@ -1,4 +1,4 @@
-"""One PyBullet world: the robot on a table, a target marker and sphere obstacles.
+"""One PyBullet world: the robot on a table, a target marker and obstacles of any shape.
 
 World layout (PyBullet's world frame is the robot's base frame, z up, [m]):
 
@@ -7,7 +7,10 @@ World layout (PyBullet's world frame is the robot's base frame, z up, [m]):
   (``SimConfig.table_half_extents``) that no pose of the arm reaches past its edge, so it matches the
   half-space ``z <= 0`` of :class:`ippo_ctrl.robot.CollisionModel`;
 * a ground plane under the table (scenery: nothing reaches it);
-* a target marker (a small visual-only sphere) and static obstacle spheres.
+* a target marker (a small visual-only sphere) and static obstacles, one body each
+  (:meth:`PyBulletSim.set_obstacles`): spheres, boxes, capsules and cylinders as PyBullet's primitives of the
+  same size, convex meshes as PyBullet's hull of their vertices and half-spaces as static planes
+  (:func:`obstacle_geometry`).
 
 The URDF writes every collision capsule as a cylinder plus a sphere at each end, whose union is exactly the
 capsule Coal uses, so PyBullet's contacts and Coal's distances describe the same geometry. Contacts are
@@ -31,21 +34,27 @@ import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 from xml.etree import ElementTree
 
 import numpy as np
+import pinocchio as pin
 import pybullet as p
 
 from ippo_ctrl import _validate
-from ippo_ctrl.exceptions import ConfigurationError, IppoCtrlError
+from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError, IppoCtrlError
 from ippo_ctrl.robot.model import RobotModel
-from ippo_ctrl.scene.shapes import Sphere
+from ippo_ctrl.scene.shapes import Box, Capsule, ConvexMesh, Cylinder, HalfSpace, Obstacle, Sphere, check_obstacles
 
 #: Colours (RGBA) of the scenery.
 TARGET_RGBA = (0.1, 0.8, 0.1, 0.9)
 OBSTACLE_RGBA = (0.85, 0.15, 0.1, 1.0)
 TABLE_RGBA = (0.55, 0.42, 0.3, 1.0)
+#: Half size [m] of the square slab that shows a half-space's boundary (its collision shape is unbounded).
+HALFSPACE_VISUAL_HALF_SIZE = 1.0
+#: Thickness [m] of that slab, drawn on the solid side of the boundary.
+HALFSPACE_VISUAL_THICKNESS = 0.01
+_Z = np.array([0.0, 0.0, 1.0])
 
 
 class SimError(IppoCtrlError, RuntimeError):
@@ -135,6 +144,72 @@ class Contacts(NamedTuple):
         return bool(self.obstacles) or self.table or self.self_collision
 
 
+class _ObstacleBody(NamedTuple):
+    """An obstacle's PyBullet body and the :func:`body_key` it was made for."""
+
+    body: int
+    key: tuple
+
+
+def body_key(obstacle: Obstacle) -> tuple:
+    """What an obstacle's PyBullet body depends on beyond its pose: the obstacle's ``geometry_key``, and for
+    a half-space only its kind (its plane is placed by a pose, :func:`obstacle_pose`)."""
+    return ("halfspace",) if isinstance(obstacle, HalfSpace) else obstacle.geometry_key
+
+
+def obstacle_pose(obstacle: Obstacle) -> tuple[list[float], list[float]]:
+    """The base position [m] and orientation (quaternion x, y, z, w) of an obstacle's body: its ``center`` and
+    ``rotation``; for a half-space the point of its boundary nearest the origin, turned so that the body's z
+    axis is the outward normal."""
+    if isinstance(obstacle, HalfSpace):
+        quaternion = pin.Quaternion.FromTwoVectors(_Z, np.asarray(obstacle.normal))
+        return obstacle.center.tolist(), quaternion.coeffs().tolist()
+    return obstacle.center.tolist(), pin.Quaternion(np.asarray(obstacle.rotation)).coeffs().tolist()
+
+
+def obstacle_geometry(obstacle: Obstacle) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The keyword arguments of ``createCollisionShape`` and ``createVisualShape`` for an obstacle, in its
+    body's frame (:func:`obstacle_pose`).
+
+    PyBullet's conventions, measured with closest-point queries: a capsule's ``height`` is the length of its
+    segment between the cap centres (:attr:`Capsule.length`), a cylinder's is its full length, a box takes
+    half extents. A convex mesh is PyBullet's convex hull of the vertices; a half-space is a ``GEOM_PLANE``
+    (Bullet's static plane, the solid below it) whose normal is the body's z axis, shown as a slab of
+    :data:`HALFSPACE_VISUAL_HALF_SIZE`. Spheres, capsules and planes are exact; PyBullet's 1 mm collision
+    margin rounds a box's and a cylinder's edges (distances near them up to 0.7 mm more than the exact ones)
+    and grows a mesh's hull (distances 1 mm less).
+    """
+    if isinstance(obstacle, Sphere):
+        args: dict[str, Any] = {"shapeType": p.GEOM_SPHERE, "radius": obstacle.radius}
+        return args, dict(args)
+    if isinstance(obstacle, Box):
+        args = {"shapeType": p.GEOM_BOX, "halfExtents": (obstacle.size / 2).tolist()}
+        return args, dict(args)
+    if isinstance(obstacle, Capsule):
+        if obstacle.length == 0.0:
+            args = {"shapeType": p.GEOM_SPHERE, "radius": obstacle.radius}
+            return args, dict(args)
+        collision = {"shapeType": p.GEOM_CAPSULE, "radius": obstacle.radius, "height": obstacle.length}
+        return collision, {"shapeType": p.GEOM_CAPSULE, "radius": obstacle.radius, "length": obstacle.length}
+    if isinstance(obstacle, Cylinder):
+        collision = {"shapeType": p.GEOM_CYLINDER, "radius": obstacle.radius, "height": obstacle.length}
+        return collision, {"shapeType": p.GEOM_CYLINDER, "radius": obstacle.radius, "length": obstacle.length}
+    if isinstance(obstacle, ConvexMesh):
+        vertices = obstacle.vertices.tolist()
+        collision = {"shapeType": p.GEOM_MESH, "vertices": vertices}
+        return collision, {"shapeType": p.GEOM_MESH, "vertices": vertices, "indices": obstacle.faces.ravel().tolist()}
+    if isinstance(obstacle, HalfSpace):
+        half = HALFSPACE_VISUAL_HALF_SIZE
+        t = HALFSPACE_VISUAL_THICKNESS
+        visual = {
+            "shapeType": p.GEOM_BOX,
+            "halfExtents": [half, half, t / 2],
+            "visualFramePosition": [0.0, 0.0, -t / 2],
+        }
+        return {"shapeType": p.GEOM_PLANE, "planeNormal": [0.0, 0.0, 1.0]}, visual
+    raise InvalidInputError(f"not an obstacle shape: {type(obstacle).__name__}")
+
+
 def _links_without_inertia(urdf_path: Path) -> list[str]:
     """Names of the URDF's links that have no ``<inertial>`` element."""
     try:
@@ -164,7 +239,7 @@ def _quiet_stdout() -> Iterator[None]:
 
 
 class PyBulletSim:
-    """A PyBullet world with the robot, table, plane, target marker and obstacle spheres.
+    """A PyBullet world with the robot, table, plane, target marker and obstacles (:mod:`ippo_ctrl.scene.shapes`).
 
     Args:
         robot: The kinematic model whose URDF, joint names and limits the simulation uses.
@@ -276,8 +351,8 @@ class PyBulletSim:
                 if not layout.checks_self(name_a, name_b):
                     p.setCollisionFilterPair(body, body, a, b, 0, physicsClientId=cid)
 
-        self._obstacle_bodies: list[int] = []
-        self._obstacle_radii: list[float] = []
+        self._obstacle_bodies: list[_ObstacleBody] = []
+        self._obstacles: tuple[Obstacle, ...] = ()
         self._obstacle_index: dict[int, int] = {}
         self.reset_joints(np.zeros(self.robot.nq))
 
@@ -288,31 +363,56 @@ class PyBulletSim:
         t = _validate.vector(target, 3, "target")
         p.resetBasePositionAndOrientation(self.target_marker, t.tolist(), [0, 0, 0, 1], physicsClientId=self.client)
 
-    def set_obstacles(self, obstacles: Sequence[Sphere]) -> None:
-        """Place static obstacle spheres; bodies are reused while the count and radii stay the same."""
-        obstacles = tuple(obstacles)
-        for i, obs in enumerate(obstacles):
-            if not isinstance(obs, Sphere):
-                raise TypeError(f"obstacles[{i}] must be a Sphere. Got: {type(obs).__name__}")
-        radii = [float(o.radius) for o in obstacles]
+    def set_obstacles(self, obstacles: Sequence[Obstacle]) -> None:
+        """Place the obstacles, each a static body (:func:`obstacle_geometry`), in obstacle order.
+
+        An obstacle with the geometry of the body already at its index (:func:`body_key`: same kind and
+        size) moves that body (``resetBasePositionAndOrientation``, no new body); any other gets a new body,
+        and bodies beyond the new count are removed.
+
+        Raises:
+            InvalidInputError: An entry is not an obstacle shape.
+        """
+        obstacles = check_obstacles(obstacles)
         cid = self.client
-        if radii != self._obstacle_radii:
-            for body in self._obstacle_bodies:
-                p.removeBody(body, physicsClientId=cid)
-            self._obstacle_bodies = []
-            for obs in obstacles:
-                shape = p.createCollisionShape(p.GEOM_SPHERE, radius=obs.radius, physicsClientId=cid)
-                visual = p.createVisualShape(
-                    p.GEOM_SPHERE, radius=obs.radius, rgbaColor=OBSTACLE_RGBA, physicsClientId=cid
-                )
-                body = p.createMultiBody(0.0, shape, visual, obs.center.tolist(), physicsClientId=cid)
-                # The table and the plane are static too, so PyBullet never pairs them with an obstacle.
-                self._obstacle_bodies.append(body)
-            self._obstacle_radii = radii
-            self._obstacle_index = {body: i for i, body in enumerate(self._obstacle_bodies)}
-        else:
-            for body, obs in zip(self._obstacle_bodies, obstacles, strict=True):
-                p.resetBasePositionAndOrientation(body, obs.center.tolist(), [0, 0, 0, 1], physicsClientId=cid)
+        bodies = self._obstacle_bodies
+        for i, obs in enumerate(obstacles):
+            key = body_key(obs)
+            if i < len(bodies) and bodies[i].key == key:
+                position, quaternion = obstacle_pose(obs)
+                p.resetBasePositionAndOrientation(bodies[i].body, position, quaternion, physicsClientId=cid)
+                continue
+            if i < len(bodies):
+                self._remove_obstacle_body(bodies[i])
+                bodies[i] = self._make_obstacle_body(obs, key)
+            else:
+                bodies.append(self._make_obstacle_body(obs, key))
+        for extra in bodies[len(obstacles) :]:
+            self._remove_obstacle_body(extra)
+        del bodies[len(obstacles) :]
+        # The obstacles are kept: a ConvexMesh's key is its vertex array's id, valid while the array lives.
+        self._obstacles = obstacles
+        self._obstacle_index = {b.body: i for i, b in enumerate(bodies)}
+
+    @property
+    def obstacle_bodies(self) -> tuple[int, ...]:
+        """PyBullet's body id of each obstacle, in obstacle order."""
+        return tuple(b.body for b in self._obstacle_bodies)
+
+    def _make_obstacle_body(self, obstacle: Obstacle, key: tuple) -> _ObstacleBody:
+        cid = self.client
+        collision_args, visual_args = obstacle_geometry(obstacle)
+        shape = p.createCollisionShape(**collision_args, physicsClientId=cid)
+        visual = p.createVisualShape(**visual_args, rgbaColor=OBSTACLE_RGBA, physicsClientId=cid)
+        if shape < 0 or visual < 0:
+            raise SimError(f"PyBullet cannot make a body for {obstacle!r}")
+        position, quaternion = obstacle_pose(obstacle)
+        body = p.createMultiBody(0.0, shape, visual, position, quaternion, physicsClientId=cid)
+        # The table and the plane are static too, so PyBullet never pairs them with an obstacle.
+        return _ObstacleBody(body, key)
+
+    def _remove_obstacle_body(self, entry: _ObstacleBody) -> None:
+        p.removeBody(entry.body, physicsClientId=self.client)
 
     # -- joints -----------------------------------------------------------------------------------------------
 
@@ -437,7 +537,7 @@ class PyBulletSim:
         cid, body = self.client, self.body
         obstacles = []
         for other in self._obstacle_bodies:
-            points = p.getClosestPoints(body, other, max_distance_m, physicsClientId=cid)
+            points = p.getClosestPoints(body, other.body, max_distance_m, physicsClientId=cid)
             obstacles.append(min((pt[8] for pt in points), default=math.inf))
         points = p.getClosestPoints(body, self.table, max_distance_m, physicsClientId=cid)
         # getClosestPoints ignores the collision filters: leave out the links that stand on the table.
