@@ -199,3 +199,39 @@ def test_gripper_counts_as_wrist_3(robot: RobotModel) -> None:
     at_fingers = Sphere(tcp, 0.02)
     assert CollisionModel(tool_robot, [at_fingers]).obstacle_distances(q)[0] < 0
     assert CollisionModel(robot, [at_fingers]).obstacle_distances(q)[0] > 0.05
+
+
+@pytest.mark.parametrize("count", [20, 200])
+def test_the_broadphase_keeps_every_near_pair_and_the_exact_minimum(robot: RobotModel, count: int) -> None:
+    """Past ``BROADPHASE_FROM`` obstacles, ``near_set`` and ``min_distance`` cull by bounds: the pairs inside the
+    influence distance (widened per pair and per obstacle) and the smallest distance must be those of every
+    pair, as ``all_distances`` gives them (which visits every pair)."""
+    from ippo_ctrl.robot.collision import BROADPHASE_FROM
+    from ippo_ctrl.scene.shapes import Box, Capsule
+
+    assert count > BROADPHASE_FROM
+    rng = np.random.default_rng(31 + count)
+    for _ in range(15):
+        q = rng.uniform(-np.pi, np.pi, robot.nq)
+        shapes = []
+        for k in range(count):
+            center = rng.uniform([-1.0, -1.0, 0.0], [1.0, 1.0, 1.2])
+            if k % 3 == 0:
+                shapes.append(Box(center, rng.uniform(0.02, 0.2, 3)))
+            elif k % 3 == 1:
+                shapes.append(Capsule(center, 0.03, rng.uniform(0.0, 0.3)))
+            else:
+                shapes.append(Sphere(center, rng.uniform(0.01, 0.06)))
+        model = CollisionModel(robot, shapes)
+        every = model.all_distances(q)
+        assert model.min_distance(q) == pytest.approx(float(every.distance.min()), abs=2e-6)
+        widen = rng.uniform(0.0, 0.1, count)
+        per_pair = rng.uniform(0.0, 0.05, len(model.pairs))
+        nearest, near = model.near_set(q, 0.1, obstacle_reach_m=widen, pair_reach_m=per_pair)
+        reach = 0.1 + per_pair + np.where(model._pair_obstacle >= 0, widen[model._pair_obstacle], 0.0)
+        expected = set(np.flatnonzero(every.distance < reach).tolist())
+        assert set(near.index.tolist()) == expected
+        # GJK stops within about 1e-6 m of a box's or capsule's distance, from whichever guess it starts
+        np.testing.assert_allclose(near.distance, every.distance[near.index], atol=2e-6)
+        if expected:
+            assert nearest == pytest.approx(float(every.distance.min()), abs=2e-6)

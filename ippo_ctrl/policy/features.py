@@ -32,6 +32,15 @@ values per obstacle: ``d d_obs_k / d q``, how fast each joint closes (negative) 
 16 + 7 n values). It says in joint space, where the policy acts, which way is clear, and it gives the
 first-order clearance rows of the policy's clearance layer (:mod:`ippo_ctrl.policy.clearance`): the shipped
 ``ur5e_reach_obstacles`` reads it.
+
+**Obstacles that are not spheres.** Every policy was trained among spheres; any shape of
+:mod:`ippo_ctrl.scene.shapes` enters the same slots. ``d_obs_k`` is the shortest surface distance from the
+five moving links to shape ``k`` (Coal's, the same query as for a sphere), and the gradient is taken at that
+pair's witness point along its normal, so both mean for a box or a capsule what they mean for a sphere: how
+far the nearest surface is, and which joints close it. The geometry state's vectors use the shape's
+``center`` (a half-space's: its boundary's point nearest the base) where a sphere's centre stood. The slots go
+to the nearest obstacles first; a scene with more obstacles than slots leaves the farther ones to the safety
+filter, which sees them all.
 """
 
 from __future__ import annotations

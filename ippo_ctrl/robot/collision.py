@@ -1,34 +1,41 @@
 """Distances between the robot's collision capsules and the world, computed by Coal through Pinocchio.
 
-Two queries, one geometry model:
+The pairs come in groups, each a small Pinocchio ``GeometryModel`` with its own ``GeometryData``: one per
+obstacle (every robot capsule against that obstacle), and one model of the robot alone for the table and the
+self-collision pairs (a group each). Coal computes a group in a few microseconds and returns its nearest
+pair; memory and the cost of a rebuild grow linearly with the obstacle count.
 
 * :meth:`CollisionModel.obstacle_distances` is the paper's ``d_obs`` feature: for each obstacle, the shortest
   distance to the robot's feature links (``robot.collision_layout.feature_links``; for a UR the paper's five
-  moving links: upper arm, forearm, wrist 1, wrist 2, wrist 3 with any tool). Each obstacle has its own
-  ``GeometryData`` with only its pairs active, so Coal's ``computeDistances`` returns the nearest pair
-  directly and Python reads one result per obstacle.
+  moving links: upper arm, forearm, wrist 1, wrist 2, wrist 3 with any tool): one ``GeometryData`` per
+  obstacle with only those pairs active, so Python reads one result per obstacle.
 * :meth:`CollisionModel.all_distances`: every (capsule, obstacle), (capsule end, table) and self-collision
   pair with the signed distance, both witness points and the normal (reads every pair: for tests and tools).
   A capsule meets the table through the two spheres at the ends of its segment (two pairs, ``PairInfo.end``):
   the smaller of their distances is the capsule's, and each is smooth where the capsule's is not.
-* :meth:`CollisionModel.near_set` is the safety filter's query: the same pairs, grouped (one
-  ``GeometryData`` per obstacle, one for the table, one for self-collision). Coal computes a group in a few
-  microseconds and returns its nearest pair; Python reads the rest of a group only when that nearest pair is
-  inside the influence distance, and reads witness points only for the pairs inside it. The result is a
-  :class:`NearSet` of arrays (what the filter's vectorised rows take); :meth:`CollisionModel.near_pairs` gives
-  the same pairs as a list of :class:`NearPair`.
+* :meth:`CollisionModel.near_set` is the safety filter's query: Python reads the rest of a group only when its
+  nearest pair is inside the influence distance, and reads witness points only for the pairs inside it. The
+  result is a :class:`NearSet` of arrays (what the filter's vectorised rows take);
+  :meth:`CollisionModel.near_pairs` gives the same pairs as a list of :class:`NearPair`.
+* :meth:`CollisionModel.min_distance`: the smallest distance over every pair (the final guard's check).
+
+**Broadphase.** With more than :data:`BROADPHASE_FROM` obstacles, :meth:`~CollisionModel.near_set` and
+:meth:`~CollisionModel.min_distance` first bound every obstacle's distance from below in numpy: the distance
+from its ``center`` to each capsule's segment, less the capsule's radius and the obstacle's
+``bounding_radius``. Only the obstacles whose bound is inside the influence distance (for ``near_set``) or
+under the smallest exact distance found so far (for ``min_distance``, taken in the order of the bounds) reach
+Coal, so the cost of a cycle follows the obstacles near the arm, not the scene's size.
 
 Distances are between surfaces (capsule and sphere radii included) and signed: negative when the shapes
-overlap. The paper measures from the obstacle centre to the link's centre line; ours is that distance minus
-both radii, which is what a clearance means (``tests/test_collision.py`` checks the identity).
+overlap (for overlapping convex shapes, minus the penetration depth). The paper measures from the obstacle
+centre to the link's centre line; ours is that distance minus both radii, which is what a clearance means
+(``tests/test_collision.py`` checks the identity).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import NamedTuple
 
 import coal
 import numpy as np
@@ -37,153 +44,48 @@ import pinocchio as pin
 from ippo_ctrl.exceptions import InvalidInputError
 from ippo_ctrl.robot.geometry import CapsuleGeometry
 from ippo_ctrl.robot.model import RobotModel
+from ippo_ctrl.robot.pairs import KINDS, Distances, NearPair, NearSet, PairInfo
 from ippo_ctrl.scene.shapes import Box, Capsule, ConvexMesh, Cylinder, HalfSpace, Obstacle, Sphere, check_obstacles
+
+__all__ = ["KINDS", "TABLE_TOP", "CollisionModel", "Distances", "NearPair", "NearSet", "PairInfo"]
 
 #: The default table: its top is the plane z = 0 that the robot base stands on.
 TABLE_TOP = HalfSpace.table_top(0.0)
 
-
-#: One of near_set's groups: (GeometryData, its results, member pair indices, kind, the members' results,
-#: the obstacle index or -1).
-_Group = tuple[pin.GeometryData, list[coal.DistanceResult], tuple[int, ...], str, list[coal.DistanceResult], int]
-
-
-@dataclass(frozen=True)
-class PairInfo:
-    """What a row of :class:`Distances` refers to.
-
-    Attributes:
-        kind: ``"obstacle"``, ``"table"`` or ``"self"``.
-        link: Link of the robot capsule (the pair's first shape).
-        capsule: Name of that capsule.
-        other: ``"obstacle_<i>"``, ``"table"``, or the name of the other robot capsule.
-        other_link: Link of the other capsule for ``"self"`` pairs, else ``None``.
-        obstacle: Obstacle index for ``"obstacle"`` pairs, else -1.
-        end: For ``"table"`` pairs, which end of the capsule's segment (``"a"`` or ``"b"``) the pair's sphere
-            sits on (see :class:`CollisionModel`); else ``""``.
-    """
-
-    kind: str
-    link: str
-    capsule: str
-    other: str
-    other_link: str | None = None
-    obstacle: int = -1
-    end: str = ""
+#: With more obstacles than this, queries bound each obstacle's distance in numpy first (module docstring);
+#: with fewer, the bound costs more than the Coal calls it would save.
+BROADPHASE_FROM = 8
 
 
-class NearPair(NamedTuple):
-    """One pair inside the influence distance, from :meth:`CollisionModel.near_pairs`.
+class _Group:
+    """One group of pairs: its geometry model and data, the Coal results of its active pairs (``own``, in
+    order) and their rows in :attr:`CollisionModel.pairs` (``members``); ``obstacle`` is the obstacle's
+    index, or -1 for the table and self groups."""
 
-    Attributes:
-        index: Row of the pair in :attr:`CollisionModel.pairs`.
-        distance: Signed surface distance [m].
-        point_robot: Witness point on the robot capsule [m], shape (3,).
-        point_other: Witness point on the other shape [m], shape (3,).
-        normal: Unit vector from the robot capsule toward the other shape, shape (3,).
-        info: What the pair is.
-    """
+    __slots__ = ("data", "gm", "kind", "members", "obstacle", "own", "results")
 
-    index: int
-    distance: float
-    point_robot: np.ndarray
-    point_other: np.ndarray
-    normal: np.ndarray
-    info: PairInfo
-
-
-#: Pair kinds, in the order :class:`NearSet` keeps them.
-KINDS = ("obstacle", "table", "self")
+    def __init__(
+        self, gm: pin.GeometryModel, active: Sequence[int], members: Sequence[int], kind: str, obstacle: int
+    ) -> None:
+        self.gm = gm
+        self.data = _geometry_data(gm, active, signed=True)
+        self.results = list(self.data.distanceResults)  # a plain list: cheaper to index than the bound vector
+        self.members = tuple(members)
+        self.own = [self.results[a] for a in active]
+        self.kind = kind
+        self.obstacle = obstacle
 
 
-class NearSet(NamedTuple):
-    """The pairs inside the influence distance as arrays (k pairs), from :meth:`CollisionModel.near_set`.
-
-    Rows are ordered by kind (obstacle pairs, then table, then self-collision); :meth:`of` selects one kind.
-
-    Attributes:
-        index: Row of each pair in :attr:`CollisionModel.pairs`, shape (k,).
-        distance: Signed surface distance [m], shape (k,).
-        point_robot: Witness point on the robot capsule [m], shape (k, 3).
-        point_other: Witness point on the other shape [m], shape (k, 3); read from Coal for self pairs, and
-            ``point_robot + distance * normal`` (the same point, as Coal places it) for obstacle and table pairs.
-        normal: Coal's normal from the robot capsule toward the other shape, shape (k, 3).
-        frame: Frame id of the robot capsule's link, shape (k,).
-        other_frame: Frame id of the other capsule's link for self pairs, else -1, shape (k,).
-        obstacle: Obstacle index for obstacle pairs, else -1, shape (k,).
-        bounds: ``{kind: (start, stop)}``: the rows of each kind.
-    """
-
-    index: np.ndarray
-    distance: np.ndarray
-    point_robot: np.ndarray
-    point_other: np.ndarray
-    normal: np.ndarray
-    frame: np.ndarray
-    other_frame: np.ndarray
-    obstacle: np.ndarray
-    bounds: dict[str, tuple[int, int]]
-
-    @property
-    def size(self) -> int:
-        """Number of pairs."""
-        return int(self.index.shape[0])
-
-    def of(self, kind: str) -> NearSet:
-        """The pairs of one kind (views, no copies)."""
-        start, stop = self.bounds.get(kind, (0, 0))
-        cut = slice(start, stop)
-        return NearSet(
-            self.index[cut],
-            self.distance[cut],
-            self.point_robot[cut],
-            self.point_other[cut],
-            self.normal[cut],
-            self.frame[cut],
-            self.other_frame[cut],
-            self.obstacle[cut],
-            {kind: (0, stop - start)},
-        )
-
-    @classmethod
-    def from_pairs(cls, pairs: Sequence[NearPair], frame_ids: dict[str, int]) -> NearSet:
-        """A NearSet of ``pairs`` (sorted by kind), with frame ids from ``frame_ids`` (link name -> id)."""
-        ordered = sorted(pairs, key=lambda p: KINDS.index(p.info.kind))
-        bounds: dict[str, tuple[int, int]] = {}
-        for row, p in enumerate(ordered):
-            start, _ = bounds.get(p.info.kind, (row, row))
-            bounds[p.info.kind] = (start, row + 1)
-        k = len(ordered)
-        return cls(
-            np.array([p.index for p in ordered], dtype=int),
-            np.array([p.distance for p in ordered], dtype=float),
-            np.array([p.point_robot for p in ordered], dtype=float).reshape(k, 3),
-            np.array([p.point_other for p in ordered], dtype=float).reshape(k, 3),
-            np.array([p.normal for p in ordered], dtype=float).reshape(k, 3),
-            np.array([frame_ids[p.info.link] for p in ordered], dtype=int),
-            np.array([frame_ids[p.info.other_link] if p.info.other_link else -1 for p in ordered], dtype=int),
-            np.array([p.info.obstacle for p in ordered], dtype=int),
-            bounds,
-        )
-
-
-class Distances(NamedTuple):
-    """Result of :meth:`CollisionModel.all_distances`, one row per pair (P pairs).
-
-    Attributes:
-        distance: Signed surface distance [m], shape (P,); negative when overlapping.
-        point_robot: Witness point on the robot capsule [m], shape (P, 3).
-        point_other: Witness point on the other shape [m], shape (P, 3).
-        normal: Unit vector from the robot capsule toward the other shape, shape (P, 3): moving the other
-            shape by ``delta * normal`` increases the distance by ``delta``.
-        pairs: What each row is.
-    """
-
-    distance: np.ndarray
-    point_robot: np.ndarray
-    point_other: np.ndarray
-    normal: np.ndarray
-    pairs: tuple[PairInfo, ...]
+def _geometry_data(gm: pin.GeometryModel, active: Sequence[int], signed: bool) -> pin.GeometryData:
+    """A ``GeometryData`` of ``gm`` with only the pairs ``active`` on (signed distances if asked)."""
+    gd = pin.GeometryData(gm)
+    if signed:
+        for req in gd.distanceRequests:
+            req.enable_signed_distance = True
+    gd.deactivateAllCollisionPairs()
+    for index in active:
+        gd.activateCollisionPair(index)
+    return gd
 
 
 def _levers(robot: RobotModel) -> np.ndarray:
@@ -231,10 +133,6 @@ def _end_sphere_object(robot: RobotModel, capsule: CapsuleGeometry, end: str) ->
     )
 
 
-def _world_object(name: str, shape: coal.ShapeBase, translation: np.ndarray) -> pin.GeometryObject:
-    return pin.GeometryObject(name, 0, 0, pin.SE3(np.eye(3), translation), shape)
-
-
 def coal_shape(obstacle: Obstacle) -> coal.ShapeBase:
     """The Coal shape of an obstacle, in the obstacle's own frame (:func:`placement` places it)."""
     if isinstance(obstacle, Sphere):
@@ -271,7 +169,9 @@ class CollisionModel:
         obstacles: Obstacle shapes in the base frame (:mod:`ippo_ctrl.scene.shapes`). Change them any time with
             :meth:`set_obstacles`.
         table: The table as a half-space (default: the plane ``z = 0`` the base stands on); ``None`` for none.
-        self_collision: Whether :meth:`all_distances` includes the wrist/tool against base and upper arm.
+            Change it with :meth:`set_table`.
+        self_collision: Whether the wrist and tool are checked against the base and upper arm (the robot's
+            ``collision_layout.self_pairs``).
     """
 
     def __init__(
@@ -286,30 +186,36 @@ class CollisionModel:
         self.self_collision = self_collision
         self._obstacles: tuple[Obstacle, ...] = ()
         self._lever = _levers(robot)  # pair_speeds' table: it depends on the robot alone
+        self._capsule_objects = [_capsule_object(robot, c) for c in robot.capsules]
+        feature_links = {link for group in robot.collision_layout.feature_links.values() for link in group}
+        self._feature_capsules = [i for i, c in enumerate(robot.capsules) if c.link in feature_links]
+        # The broadphase's capsules: each one's joint, its placement there (segment along z), half-length, radius.
+        self._capsule_joint = [obj.parentJoint for obj in self._capsule_objects]
+        self._capsule_rot = np.array([obj.placement.rotation for obj in self._capsule_objects]).reshape(-1, 3, 3)
+        self._capsule_pos = np.array([obj.placement.translation for obj in self._capsule_objects]).reshape(-1, 3)
+        half = np.array([obj.geometry.halfLength for obj in self._capsule_objects])
+        self._capsule_axis = self._capsule_rot[:, :, 2] * half[:, None]  # centre to an end, in the joint frame
+        self._inv_uu = 1.0 / np.maximum(4.0 * half**2, 1e-18)
+        self._capsule_radius = np.array([c.radius for c in robot.capsules])
+        self._joints = sorted(set(self._capsule_joint))
+        self._joint_of_capsule = np.array([self._joints.index(j) for j in self._capsule_joint], dtype=int)
+        self._build_robot()
         self._build(check_obstacles(obstacles))
 
     # -- construction -----------------------------------------------------------------------------------------
 
-    def _build(self, obstacles: tuple[Obstacle, ...]) -> None:
+    def _build_robot(self) -> None:
+        """The robot's own model: its capsules, the spheres at the ends of each capsule that meets the table,
+        the table, and the table and self-collision pairs (rows after every obstacle pair)."""
         robot = self.robot
         layout = robot.collision_layout
         gm = pin.GeometryModel()
-        capsule_ids = [gm.addGeometryObject(_capsule_object(robot, c)) for c in robot.capsules]
-        obstacle_ids = [
-            gm.addGeometryObject(pin.GeometryObject(f"obstacle_{i}", 0, 0, placement(o), coal_shape(o)))
-            for i, o in enumerate(obstacles)
-        ]
-        table_id = None
+        capsule_ids = [gm.addGeometryObject(obj) for obj in self._capsule_objects]
+        pairs: list[PairInfo] = []
+        table_pairs: list[int] = []
         if self.table is not None:
             shape = coal.Halfspace(np.asarray(self.table.normal), float(self.table.offset))
-            table_id = gm.addGeometryObject(_world_object("table", shape, np.zeros(3)))
-
-        pairs: list[PairInfo] = []
-        for cid, cap in zip(capsule_ids, robot.capsules, strict=True):
-            for k, oid in enumerate(obstacle_ids):
-                gm.addCollisionPair(pin.CollisionPair(cid, oid))
-                pairs.append(PairInfo("obstacle", cap.link, cap.name, f"obstacle_{k}", obstacle=k))
-        if table_id is not None:
+            table_id = gm.addGeometryObject(pin.GeometryObject("table", 0, 0, pin.SE3.Identity(), shape))
             # Each capsule meets the table through the spheres at its two ends: a capsule's distance to a
             # half-space is the smaller of theirs (exactly: it is linear along the segment), and each end's
             # distance is smooth, where the capsule's jumps from one end to the other as the capsule tilts
@@ -320,79 +226,71 @@ class CollisionModel:
                     for end in ("a", "b"):
                         sphere_id = gm.addGeometryObject(_end_sphere_object(robot, cap, end))
                         gm.addCollisionPair(pin.CollisionPair(sphere_id, table_id))
+                        table_pairs.append(len(pairs))
                         pairs.append(PairInfo("table", cap.link, cap.name, "table", end=end))
+        self_pairs: list[int] = []
         if self.self_collision:
             checked = set(layout.self_pairs)  # (link, other link), each pair once in its layout's order
             for cid, cap in zip(capsule_ids, robot.capsules, strict=True):
                 for oid, other in zip(capsule_ids, robot.capsules, strict=True):
                     if (cap.link, other.link) in checked:
                         gm.addCollisionPair(pin.CollisionPair(cid, oid))
+                        self_pairs.append(len(pairs))
                         pairs.append(PairInfo("self", cap.link, cap.name, other.name, other_link=other.link))
+        self._robot_gm = gm
+        self._robot_pairs = tuple(pairs)
+        self._robot_active = {"table": table_pairs, "self": self_pairs}
 
-        self.geometry_model = gm
+    def _obstacle_model(self, k: int, obstacle: Obstacle) -> pin.GeometryModel:
+        """Obstacle ``k``'s model: every robot capsule (pair ``c`` is capsule ``c``) and the obstacle, last."""
+        gm = pin.GeometryModel()
+        for obj in self._capsule_objects:
+            gm.addGeometryObject(obj)
+        oid = gm.addGeometryObject(pin.GeometryObject(f"obstacle_{k}", 0, 0, placement(obstacle), coal_shape(obstacle)))
+        for c in range(len(self._capsule_objects)):
+            gm.addCollisionPair(pin.CollisionPair(c, oid))
+        return gm
+
+    def _build(self, obstacles: tuple[Obstacle, ...]) -> None:
+        robot = self.robot
+        n, n_caps = len(obstacles), len(robot.capsules)
+        # Rows: the obstacle pairs capsule by capsule (row c * n + k: capsule c, obstacle k), then the robot's.
+        pairs = [
+            PairInfo("obstacle", cap.link, cap.name, f"obstacle_{k}", obstacle=k)
+            for cap in robot.capsules
+            for k in range(n)
+        ]
+        pairs.extend(self._robot_pairs)
         self.pairs: tuple[PairInfo, ...] = tuple(pairs)
         frame_of = robot.model.getFrameId
         self._pair_frame = np.array([frame_of(p.link) for p in pairs], dtype=int)
         self._pair_other_frame = np.array([frame_of(p.other_link) if p.other_link else -1 for p in pairs], dtype=int)
         self._pair_obstacle = np.array([p.obstacle for p in pairs], dtype=int)
         capsule_index = {c.name: i for i, c in enumerate(robot.capsules)}
-        none = len(robot.capsules)
         self._pair_capsule = np.array([capsule_index[p.capsule] for p in pairs], dtype=int)
         self._pair_other_capsule = np.array(
-            [capsule_index.get(p.other, none) if p.kind == "self" else none for p in pairs], dtype=int
+            [capsule_index.get(p.other, n_caps) if p.kind == "self" else n_caps for p in pairs], dtype=int
         )
-        self._all_data = pin.GeometryData(gm)
-        for req in self._all_data.distanceRequests:
-            req.enable_signed_distance = True
-        # One GeometryData per obstacle with only (feature-link capsule, that obstacle) pairs active.
-        feature_links = {link for group in layout.feature_links.values() for link in group}
-        self._feature_data: list[pin.GeometryData] = []
-        for k in range(len(obstacles)):
-            gd = pin.GeometryData(gm)
-            gd.deactivateAllCollisionPairs()
-            for index, info in enumerate(pairs):
-                if info.kind == "obstacle" and info.obstacle == k and info.link in feature_links:
-                    gd.activateCollisionPair(index)
-            self._feature_data.append(gd)
-        # Coal's result vectors are views into the GeometryData: fetch them once, read them every call.
-        # Plain lists of the result objects: indexing a list is cheaper than indexing the bound vector.
-        self._feature_results = [list(gd.distanceResults) for gd in self._feature_data]
-        self._all_results = self._all_data.distanceResults
-        self._obstacle_ids = obstacle_ids
-        self._set_obstacle_state(obstacles)
-        self._groups_built: list[_Group] | None = None  # near_set's, built on its first call (envs never ask)
-
-    @property
-    def _groups(self) -> list[_Group]:
-        """near_set's groups: one GeometryData per group (each obstacle, the table, self-collision) with its
-        pairs active, as (GeometryData, its results, members, kind, the members' results, obstacle index or -1),
-        in KINDS order."""
-        if self._groups_built is not None:
-            return self._groups_built
-        pairs, gm = self.pairs, self.geometry_model
-        groups: list[list[int]] = [
-            [i for i, p in enumerate(pairs) if p.obstacle == k] for k in range(len(self._obstacle_ids))
+        every = range(n_caps)
+        self._obstacle_groups = [
+            _Group(self._obstacle_model(k, o), every, [c * n + k for c in every], "obstacle", k)
+            for k, o in enumerate(obstacles)
         ]
-        groups.append([i for i, p in enumerate(pairs) if p.kind == "table"])
-        groups.append([i for i, p in enumerate(pairs) if p.kind == "self"])
-        built = []
-        for members in groups:
-            if not members:
-                continue
-            gd = pin.GeometryData(gm)
-            for req in gd.distanceRequests:
-                req.enable_signed_distance = True
-            gd.deactivateAllCollisionPairs()
-            for index in members:
-                gd.activateCollisionPair(index)
-            # Plain lists of the (live) result objects, all and the group's own: cheaper than the bound vector.
-            results = list(gd.distanceResults)
-            own = [results[i] for i in members]
-            built.append((gd, results, tuple(members), pairs[members[0]].kind, own, pairs[members[0]].obstacle))
-        self._groups_built = built
-        return built
+        offset = n * n_caps
+        robot_groups = []
+        for kind in ("table", "self"):
+            active = self._robot_active[kind]
+            if active:
+                members = [offset + i for i, p in enumerate(self._robot_pairs) if p.kind == kind]
+                robot_groups.append(_Group(self._robot_gm, active, members, kind, -1))
+        self._robot_groups = robot_groups
+        self._groups = [*self._obstacle_groups, *robot_groups]  # in KINDS order
+        # d_obs: per obstacle, a GeometryData with only the (feature-link capsule, obstacle) pairs on.
+        self._feature_data = [_geometry_data(g.gm, self._feature_capsules, signed=False) for g in self._obstacle_groups]
+        self._feature_results = [list(gd.distanceResults) for gd in self._feature_data]
+        self._set_obstacle_state(obstacles)
 
-    # -- obstacles ------------------------------------------------------------------------------------------------
+    # -- obstacles and table ----------------------------------------------------------------------------------------
 
     @property
     def obstacles(self) -> tuple[Obstacle, ...]:
@@ -402,7 +300,7 @@ class CollisionModel:
 
     def set_obstacles(self, obstacles: Sequence[Obstacle]) -> None:
         """Replace the obstacles. The same count, kinds and sizes (``geometry_key``): only the poses change
-        (cheap); else the geometry is rebuilt."""
+        (cheap); else the obstacles' models are rebuilt (linear in their count)."""
         obstacles = check_obstacles(obstacles)
         same_shape = len(obstacles) == len(self._obstacles) and all(
             new.geometry_key == old.geometry_key for new, old in zip(obstacles, self._obstacles, strict=True)
@@ -410,10 +308,25 @@ class CollisionModel:
         if not same_shape:
             self._build(obstacles)
             return
-        objects = self.geometry_model.geometryObjects
-        for gid, obs in zip(self._obstacle_ids, obstacles, strict=True):
-            objects[gid].placement = placement(obs)
+        last = len(self._capsule_objects)  # each obstacle's object follows the capsules in its model
+        for group, obs in zip(self._obstacle_groups, obstacles, strict=True):
+            group.gm.geometryObjects[last].placement = placement(obs)
         self._set_obstacle_state(obstacles)
+
+    def _set_obstacle_state(self, obstacles: tuple[Obstacle, ...]) -> None:
+        self._obstacles = obstacles
+        self.obstacle_velocities = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 3)
+        self.obstacles_moving = bool(np.any(self.obstacle_velocities))
+        self._centers = np.array([o.center for o in obstacles], dtype=float).reshape(-1, 3)
+        self._bounds = np.array([o.bounding_radius for o in obstacles], dtype=float)
+
+    def set_table(self, table: HalfSpace | None) -> None:
+        """Replace the table (a half-space, e.g. ``HalfSpace.table_top(height)``; ``None`` for none): a rebuild."""
+        if table is not None and not isinstance(table, HalfSpace):
+            raise InvalidInputError(f"table must be a HalfSpace or None. Got: {type(table).__name__}")
+        self.table = table
+        self._build_robot()
+        self._build(self._obstacles)
 
     def surface_distances(self, point: np.ndarray) -> np.ndarray:
         """Per obstacle, the signed distance [m] from ``point`` (3,) [m] to its surface (negative inside)."""
@@ -422,20 +335,28 @@ class CollisionModel:
         request = coal.DistanceRequest()
         request.enable_signed_distance = True
         out = np.empty(len(self._obstacles))
-        objects = self.geometry_model.geometryObjects
-        for k, gid in enumerate(self._obstacle_ids):
-            obj = objects[gid]
-            result = coal.DistanceResult()
+        last = len(self._capsule_objects)
+        for k, group in enumerate(self._obstacle_groups):
+            obj = group.gm.geometryObjects[last]
             pose = coal.Transform3s(obj.placement.rotation, obj.placement.translation)
-            out[k] = coal.distance(obj.geometry, pose, probe, where, request, result) + 1e-9
+            out[k] = coal.distance(obj.geometry, pose, probe, where, request, coal.DistanceResult()) + 1e-9
         return out
 
-    def _set_obstacle_state(self, obstacles: tuple[Obstacle, ...]) -> None:
-        self._obstacles = obstacles
-        self.obstacle_velocities = np.array([o.velocity for o in obstacles], dtype=float).reshape(-1, 3)
-        self.obstacles_moving = bool(np.any(self.obstacle_velocities))
-
     # -- queries --------------------------------------------------------------------------------------------------
+
+    def _lower_bounds(self) -> np.ndarray:
+        """Per obstacle, a lower bound [m] on its distance to the arm at the configuration of the robot's
+        ``data`` (after forward kinematics): centre to each capsule's segment, less both bounding radii."""
+        oMi = self.robot.data.oMi
+        pose = np.array([oMi[j].homogeneous for j in self._joints])[self._joint_of_capsule]  # (C, 4, 4)
+        mid = np.einsum("cij,cj->ci", pose[:, :3, :3], self._capsule_pos) + pose[:, :3, 3]
+        axis = np.einsum("cij,cj->ci", pose[:, :3, :3], self._capsule_axis)  # half-length included
+        a, u = mid - axis, 2.0 * axis
+        w = self._centers[:, None, :] - a
+        t = np.clip(np.einsum("nci,ci->nc", w, u) * self._inv_uu, 0.0, 1.0)
+        gap = w - t[..., None] * u
+        d = np.sqrt(np.einsum("nci,nci->nc", gap, gap)) - self._capsule_radius
+        return d.min(axis=1) - self._bounds
 
     def obstacle_distances(self, q: object) -> np.ndarray:
         """The paper's ``d_obs``: per obstacle, the shortest surface distance [m] to the five moving links.
@@ -458,52 +379,56 @@ class CollisionModel:
     ) -> tuple[list[float], list[np.ndarray], list[np.ndarray], np.ndarray]:
         """Per obstacle, its nearest (feature link, obstacle) pair at ``q``: the distance [m], the witness point
         on the link [m], Coal's normal from the link toward the obstacle, and the link's frame id (array)."""
-        index = self._nearest_pairs(q)
-        nearest = [self._feature_results[k][i] for k, i in enumerate(index)]
+        capsule = self._nearest_capsules(q)
+        nearest = [self._feature_results[k][c] for k, c in enumerate(capsule)]
+        n = len(capsule)
+        rows = [c * n + k for k, c in enumerate(capsule)]
         return (
             [r.min_distance for r in nearest],
             [r.getNearestPoint1() for r in nearest],
             [r.normal for r in nearest],
-            self._pair_frame[index],
+            self._pair_frame[rows],
         )
 
     def _nearest_to_obstacles(self, q: np.ndarray) -> list[coal.DistanceResult]:
         """Per obstacle, Coal's result for its nearest (feature link, obstacle) pair at ``q`` (live views,
         valid until the next query)."""
-        # results[k][index[k]] for each obstacle k; map is the cheapest form of it on this hot path
-        return list(map(list.__getitem__, self._feature_results, self._nearest_pairs(q)))
+        # results[k][capsule[k]] for each obstacle k; map is the cheapest form of it on this hot path
+        return list(map(list.__getitem__, self._feature_results, self._nearest_capsules(q)))
 
-    def _nearest_pairs(self, q: np.ndarray) -> list[int]:
-        """Per obstacle, the index (in :attr:`pairs`) of its nearest (feature link, obstacle) pair at ``q``; the
-        results of ``_feature_results`` hold their distances afterwards. The hot path of every env step and
-        control cycle: one Pinocchio call per obstacle does the work (the first also runs FK into the robot's
+    def _nearest_capsules(self, q: np.ndarray) -> list[int]:
+        """Per obstacle, the capsule of its nearest (feature link, obstacle) pair at ``q``; the results of
+        ``_feature_results`` hold their distances afterwards. The hot path of every env step and control
+        cycle: one Pinocchio call per obstacle does the work (the first also runs FK into the robot's
         ``data``)."""
-        model, data, gm = self.robot.model, self.robot.data, self.geometry_model
+        model, data = self.robot.model, self.robot.data
         if not self._feature_data:
             pin.forwardKinematics(model, data, q)
             return []
-        first, *rest = self._feature_data
-        index = [pin.computeDistances(model, data, gm, first, q)]
-        for gd in rest:
-            pin.updateGeometryPlacements(model, data, gm, gd)
-            index.append(pin.computeDistances(gm, gd))
+        groups = self._obstacle_groups
+        first = pin.computeDistances(model, data, groups[0].gm, self._feature_data[0], q)
+        index = [first]
+        for group, gd in zip(groups[1:], self._feature_data[1:], strict=True):
+            pin.updateGeometryPlacements(model, data, group.gm, gd)
+            index.append(pin.computeDistances(group.gm, gd))
         return index
 
     def all_distances(self, q: object) -> Distances:
         """Every pair's signed distance, witness points and normal at ``q`` [rad] (see :class:`Distances`)."""
         q = self.robot.check_q(q)
-        pin.computeDistances(self.robot.model, self.robot.data, self.geometry_model, self._all_data, q)
-        results = self._all_results
-        if not self.pairs:
-            empty = np.empty((0, 3))
-            return Distances(np.empty(0), empty, empty.copy(), empty.copy(), self.pairs)
-        return Distances(
-            np.array([r.min_distance for r in results]),
-            np.array([r.getNearestPoint1() for r in results]),
-            np.array([r.getNearestPoint2() for r in results]),
-            np.array([r.normal for r in results]),
-            self.pairs,
-        )
+        model, data = self.robot.model, self.robot.data
+        pin.forwardKinematics(model, data, q)
+        k = len(self.pairs)
+        out = Distances(np.empty(k), np.empty((k, 3)), np.empty((k, 3)), np.empty((k, 3)), self.pairs)
+        for group in self._groups:
+            pin.updateGeometryPlacements(model, data, group.gm, group.data)
+            pin.computeDistances(group.gm, group.data)
+            for row, res in zip(group.members, group.own, strict=True):
+                out.distance[row] = res.min_distance
+                out.point_robot[row] = res.getNearestPoint1()
+                out.point_other[row] = res.getNearestPoint2()
+                out.normal[row] = res.normal
+        return out
 
     def near_set(
         self,
@@ -521,42 +446,59 @@ class CollisionModel:
         the influence distance of each obstacle's pairs by that much [m] (a moving obstacle's);
         ``pair_reach_m`` (one per pair of :attr:`pairs`) widens each pair's by its own amount [m]
         (:meth:`pair_speeds` times a time: how far the arm closes it).
-        Returns ``(inf, empty)`` without pairs.
+        Returns ``(inf, empty)`` without pairs. With the broadphase (module docstring), an obstacle it leaves
+        out counts toward the smallest distance with its lower bound, which is beyond its influence distance:
+        the smallest distance is exact whenever it is inside an influence distance.
         """
         q = self.robot.check_q(q)
-        model, data, gm = self.robot.model, self.robot.data, self.geometry_model
+        model, data = self.robot.model, self.robot.data
         if jacobians:
             pin.computeJointJacobians(model, data, q)
             pin.updateFramePlacements(model, data)
         else:
             pin.forwardKinematics(model, data, q)
         nearest = math.inf
+        groups = self._groups
+        if len(self._obstacle_groups) > BROADPHASE_FROM:
+            bound = self._lower_bounds()
+            reach = np.full(bound.shape, influence_m)
+            if obstacle_reach_m is not None:
+                reach += obstacle_reach_m
+            if pair_reach_m is not None:
+                n = len(self._obstacle_groups)
+                reach += pair_reach_m[: n * len(self._capsule_objects)].reshape(-1, n).max(axis=0)
+            far = bound >= reach
+            if far.any():
+                nearest = float(bound[far].min())
+                groups = [g for g, out in zip(self._obstacle_groups, far.tolist(), strict=True) if not out]
+                groups += self._robot_groups
         index: list[int] = []
         dist: list[float] = []
         p_robot: list[np.ndarray] = []
         p_other: list[np.ndarray] = []
         normal: list[np.ndarray] = []
         bounds: dict[str, tuple[int, int]] = {}
-        for gd, results, members, kind, mine, obstacle in self._groups:
+        for group in groups:
+            gm, gd, kind, obstacle = group.gm, group.data, group.kind, group.obstacle
             pin.updateGeometryPlacements(model, data, gm, gd)
-            best = results[pin.computeDistances(gm, gd)].min_distance
+            best = group.results[pin.computeDistances(gm, gd)].min_distance
             if best < nearest:
                 nearest = best
-            reach = influence_m
+            reach_k = influence_m
             if obstacle_reach_m is not None and obstacle >= 0:
-                reach += obstacle_reach_m[obstacle]
+                reach_k += obstacle_reach_m[obstacle]
             own = None
             if pair_reach_m is not None:
-                own = (pair_reach_m[list(members)] + reach).tolist()
+                own = (pair_reach_m[list(group.members)] + reach_k).tolist()
                 if best >= max(own):
                     continue
-            elif best >= reach:
+            elif best >= reach_k:
                 continue
             start = bounds[kind][0] if kind in bounds else len(index)
             both = kind == "self"  # the other witness point moves only for self pairs; else p_o = p_r + d n
-            for m, (i, res) in enumerate(zip(members, mine, strict=True)):
+            for m, (i, res) in enumerate(zip(group.members, group.own, strict=True)):
                 d = res.min_distance
-                if d < (reach if own is None else own[m]):
+                if d < (reach_k if own is None else own[m]):
                     index.append(i)
                     dist.append(d)
                     p_robot.append(res.getNearestPoint1())
@@ -610,9 +552,27 @@ class CollisionModel:
         ]
 
     def min_distance(self, q: object) -> float:
-        """Smallest signed distance [m] over all pairs (``inf`` when there are none)."""
+        """Smallest signed distance [m] over all pairs (``inf`` when there are none); exact, with or without
+        the broadphase (which visits the obstacles in the order of their bounds and stops at the first whose
+        bound is no smaller than the distance found)."""
         q = self.robot.check_q(q)
-        if not self.pairs:
-            return float("inf")
-        nearest = pin.computeDistances(self.robot.model, self.robot.data, self.geometry_model, self._all_data, q)
-        return float(self._all_results[nearest].min_distance)
+        model, data = self.robot.model, self.robot.data
+        pin.forwardKinematics(model, data, q)
+        nearest = math.inf
+        for group in self._robot_groups:
+            pin.updateGeometryPlacements(model, data, group.gm, group.data)
+            nearest = min(nearest, group.results[pin.computeDistances(group.gm, group.data)].min_distance)
+        groups = self._obstacle_groups
+        if len(groups) <= BROADPHASE_FROM:
+            for group in groups:
+                pin.updateGeometryPlacements(model, data, group.gm, group.data)
+                nearest = min(nearest, group.results[pin.computeDistances(group.gm, group.data)].min_distance)
+            return float(nearest)
+        bound = self._lower_bounds()
+        for k in np.argsort(bound).tolist():
+            if bound[k] >= nearest:
+                break
+            group = groups[k]
+            pin.updateGeometryPlacements(model, data, group.gm, group.data)
+            nearest = min(nearest, group.results[pin.computeDistances(group.gm, group.data)].min_distance)
+        return float(nearest)
