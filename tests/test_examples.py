@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import re
+import shutil
 from pathlib import Path
 from types import ModuleType
 
@@ -59,3 +60,17 @@ def test_readme_python_blocks_run_in_order() -> None:
             assert np.linalg.norm(controller.robot.tcp_position(q) - controller.target) < 1e-3
     for name in ("result", "moving"):  # the closed loop in PyBullet
         assert not namespace[name].contact, name
+
+
+@pytest.mark.parametrize("page", ["docs/training.md", "docs/cells.md"])
+def test_a_docs_pages_python_blocks_run_in_order(page: str, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """The python blocks of a docs page run top to bottom in one namespace, in a folder that holds a copy of
+    the repository's ``cells/`` (what a block may read or write stays out of the checkout)."""
+    pytest.importorskip("gymnasium")
+    shutil.copytree(REPO / "cells", tmp_path / "cells")
+    monkeypatch.chdir(tmp_path)
+    blocks = re.findall(r"```python\n(.*?)```", (REPO / page).read_text(), re.S)
+    assert blocks, f"{page} has no python block"
+    namespace: dict[str, object] = {}
+    for k, block in enumerate(blocks):
+        exec(compile(block, f"{page} python block {k}", "exec"), namespace)

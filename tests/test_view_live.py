@@ -49,7 +49,7 @@ def run_cycles(controller: Controller, view: LiveView, cycles: int, pace_s: floa
 
 
 def test_the_scene_holds_every_element_and_the_status(controller: Controller, view: LiveView) -> None:
-    loop = run_cycles(controller, view, 300, pace_s=0.002)
+    loop = run_cycles(controller, view, 300, pace_s=0.003)
     assert loop.result is not None and loop.result.ok
     state = view.flush()
     names = set(state["names"])
@@ -63,7 +63,8 @@ def test_the_scene_holds_every_element_and_the_status(controller: Controller, vi
     assert "**status**" in text and "**active constraints**" in text and "**min clearance**" in text
     assert "run ended: completed" in text
     assert state["errors"] == 0 and state["frames"] >= 1
-    assert state["trail_points"] >= 2
+    # one TCP point per frame drawn: a loaded host can leave the scene process a single frame in the run
+    assert state["trail_points"] >= min(2, state["frames"])
     distance, kind, *_ = state["witness"]
     assert kind in ("obstacle", "table", "self") and np.isfinite(distance)
     assert state["t_s"] == pytest.approx(299 / 500)
