@@ -5,9 +5,9 @@ UR5e with the 2F-140, ``Controller(None, robot, ControllerConfig(mode="model"))`
 final guard and the task term; no policy, whose query is a separate cost) reaching from the start pose to a
 target, on an ideal robot (the state is the command) for ``--cycles`` cycles at 500 Hz. The spheres (radius
 2.5 cm, seeded) fill the box ``[-1, 1] x [-1, 1] x [0.05, 1.2]`` m around the base, none within 10 cm of the
-arm at the start or of the straight TCP path to the target, so that the step's work is the scene's and not
-a stop's. Reported per size: ``set_obstacles`` time (first build, then a pose-only update), step median and
-p99 [us], the statuses, and the process's peak RSS [MB].
+arm's capsules at the start or 15 cm of the straight TCP path to the target, so that the step's work is the
+scene's and not a stop's. Reported per size: ``set_obstacles`` time (first build, then a pose-only update),
+step median and p99 [us], the statuses, and the process's peak RSS [MB].
 
 ``--base REV`` runs the same child code on another commit, checked out into a temporary git worktree, in the
 same run, sizes up to ``--base-max`` (the per-pair layout of the commits before the broadphase grows with
@@ -20,7 +20,6 @@ the square of the count: 1.56 GB at 100 spheres, 11.9 GB at 300).
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import resource
 import shlex
@@ -45,6 +44,7 @@ def child(n: int, cycles: int, seed: int) -> dict[str, Any]:
     """One scene size in this process: build, time, measure (imports the ``ippo_ctrl`` on ``sys.path``)."""
     import ippo_ctrl
     from ippo_ctrl.control import Controller, ControllerConfig, RobotState
+    from ippo_ctrl.robot.collision import CollisionModel
     from ippo_ctrl.robot.model import RobotModel
     from ippo_ctrl.scene.shapes import Sphere
 
@@ -54,18 +54,19 @@ def child(n: int, cycles: int, seed: int) -> dict[str, Any]:
     rng = np.random.default_rng(seed)
     start_tcp, target = robot.tcp_position(q0), np.array(TARGET)
     path = np.linspace(start_tcp, target, 40)
-    # points along the arm at the start: each link origin, densely interpolated
-    robot.forward(q0)
-    joints = np.array([robot.data.oMi[j].translation for j in range(1, robot.model.njoints)])
-    arm = np.concatenate([np.linspace(a, b, 10) for a, b in itertools.pairwise(joints)] + [path])
     spheres: list[Sphere] = []
     while len(spheres) < n:
-        c = rng.uniform([-1.0, -1.0, 0.05], [1.0, 1.0, 1.2], size=(4 * n, 3))
-        gap = np.min(np.linalg.norm(c[:, None, :] - arm[None], axis=2), axis=1)
-        for center in c[gap > 0.15]:
-            spheres.append(Sphere(center, 0.025))
-            if len(spheres) == n:
-                break
+        c = rng.uniform([-1.0, -1.0, 0.05], [1.0, 1.0, 1.2], size=(min(4 * n, 200), 3))  # small checker
+        candidates = [Sphere(center, 0.025) for center in c]
+        to_arm = CollisionModel(robot, candidates, table=None, self_collision=False).all_distances(q0)
+        per_sphere = np.full(len(candidates), np.inf)
+        np.minimum.at(per_sphere, [p.obstacle for p in to_arm.pairs], to_arm.distance)
+        to_path = np.min(np.linalg.norm(c[:, None, :] - path[None], axis=2), axis=1)
+        for sphere, keep in zip(candidates, (per_sphere > 0.1) & (to_path > 0.15), strict=True):
+            if keep:
+                spheres.append(sphere)
+                if len(spheres) == n:
+                    break
     controller.warm_up()
     t0 = time.perf_counter()
     controller.set_obstacles(spheres)
@@ -93,6 +94,7 @@ def child(n: int, cycles: int, seed: int) -> dict[str, Any]:
         "statuses": statuses,
         "final_error_mm": round(1e3 * float(np.linalg.norm(robot.tcp_position(q) - target)), 2),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "rss_after_mb": round(int(Path("/proc/self/statm").read_text().split()[1]) * resource.getpagesize() / 2**20, 1),
         "ippo_ctrl_from": str(Path(ippo_ctrl.__file__).parent),
     }
 

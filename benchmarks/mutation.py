@@ -150,7 +150,7 @@ MODULES = (
     ),
     Module(
         "controller",
-        ("ippo_ctrl/control/controller.py",),
+        ("ippo_ctrl/control/controller.py", "ippo_ctrl/control/task.py"),
         ("tests/test_mutants_control.py", "tests/test_controller.py", "tests/test_controller_properties.py"),
         env=(("IPPO_CTRL_PROPERTY_EXAMPLES", "3"),),
         first=(
@@ -161,8 +161,8 @@ MODULES = (
             "Controller._brake",
             "Controller._run",
             "Controller.step",
-            "Controller._task_term",
-            "Controller._task_velocity",
+            "task_term",
+            "task_velocity",
             "Controller._scene_problem",
         ),
     ),

@@ -48,6 +48,10 @@ class ControllerConfig:
         task_speed_m_s: Cap on that velocity [m/s]; 0.25, the default tool speed of UR's ``movel``: fast
             enough that a reach which slides along an obstacle ends within the closed loop's 10 s.
         task_damping: Damping ``lambda`` of the task term's least squares [m] (robust near singularities).
+        task_turn_speed_rad_s: With a target orientation, the cap on the tool's turning rate ``w = k e``
+            [rad/s] toward it (``e`` the rotation vector of the orientation error, ``k`` ``task_gain_per_s``).
+        orientation_length_m: The length [m] that weighs the task's orientation rows against its position
+            rows (an error of 1 rad counts as one of this many metres): about a tool's length.
         task_weight: Weight [(s/m)^2] of the task in the safety filter's objective when the task's own joint
             velocity is blocked (against 1 [(s/rad)^2] on the distance to that velocity): high, so that the
             filter trades the task's least-squares joint motion for any safe one that still moves the TCP
@@ -89,6 +93,8 @@ class ControllerConfig:
     task_speed_m_s: float = 0.25
     task_damping: float = 0.02
     task_weight: float = 100.0
+    task_turn_speed_rad_s: float = 1.0
+    orientation_length_m: float = 0.1
     stall_s: float | None = 1.0
     stall_progress_m: float = 0.005
     far_distance_m: float | None = None
@@ -109,6 +115,8 @@ class ControllerConfig:
         for name in ("tracking_tolerance_rad", "hybrid_radius_m", "task_gain_per_s", "task_speed_m_s"):
             _check_number(getattr(self, name), name)
         _check_number(self.task_damping, "task_damping")
+        _check_number(self.task_turn_speed_rad_s, "task_turn_speed_rad_s")
+        _check_number(self.orientation_length_m, "orientation_length_m")
         _check_number(self.tracking_lag_s, "tracking_lag_s", open_low=False)
         _check_number(self.task_weight, "task_weight", open_low=False)
         if self.stall_s is not None:

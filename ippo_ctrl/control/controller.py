@@ -51,6 +51,7 @@ from ippo_ctrl import _validate
 from ippo_ctrl.control.checks import speed_problem, target_problem, time_problem
 from ippo_ctrl.control.config import MODELESS, ControllerConfig
 from ippo_ctrl.control.smoothing import Smoother
+from ippo_ctrl.control.task import PoseTarget, make_target, task_term, task_velocity
 from ippo_ctrl.control.types import Diagnostics, JointCommand, RobotState
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError, IppoCtrlError
 from ippo_ctrl.policy.action import ActionSpec
@@ -60,7 +61,7 @@ from ippo_ctrl.policy.policy import Policy
 from ippo_ctrl.policy.spec import REMEDY, ObservationSpec, check_match
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import JointLimits, RobotModel
-from ippo_ctrl.safety import MotionState, SafetyFilter, TaskTerm
+from ippo_ctrl.safety import MotionState, SafetyFilter
 from ippo_ctrl.safety._kernels import advance, within_limits
 from ippo_ctrl.scene.shapes import Obstacle, Sphere, check_obstacles
 from ippo_ctrl.scene.tracking import VelocityTracker
@@ -143,6 +144,7 @@ class Controller:
         self._guard_j = self.limits.jerk * self.dt_s * tol + 1e-12
         self._target: np.ndarray | None = None
         self._target_velocity = np.zeros(3)
+        self._pose_target: PoseTarget | None = None
         self._target_tracker = VelocityTracker()
         self._obstacle_tracker = VelocityTracker()
         self._need = {kind: getattr(config.safety, f"{kind}_clearance_m") for kind in ("obstacle", "table", "self")}
@@ -208,8 +210,21 @@ class Controller:
         """The target [m] in the base frame, or ``None`` before :meth:`set_target`."""
         return None if self._target is None else self._target.copy()
 
-    def set_target(self, xyz: object, velocity: object = None, t: float | None = None) -> None:
-        """Set the TCP target [m], shape (3,), in the base frame; optionally how it moves.
+    @property
+    def target_pose(self) -> PoseTarget | None:
+        """The whole target (position, velocity, orientation or ``None``, per-axis tolerances), or ``None``."""
+        return self._pose_target
+
+    def set_target(
+        self,
+        xyz: object,
+        velocity: object = None,
+        t: float | None = None,
+        orientation: object = None,
+        tolerance_rad: object = None,
+    ) -> None:
+        """Set the TCP target [m], shape (3,), in the base frame; optionally how it moves and how the tool
+        must point.
 
         Args:
             xyz: The target [m]. A malformed one raises :class:`InvalidInputError`. One the arm cannot or
@@ -220,9 +235,14 @@ class Controller:
                 part, a conveyor); ``None``: estimated from the timestamps ``t`` of successive calls
                 (:class:`~ippo_ctrl.scene.tracking.VelocityTracker`), or zero without them.
             t: The time the target was measured [s] (the clock of ``RobotState.t``), for that estimate.
+            orientation: The TCP's target orientation in the base frame: a 3x3 rotation matrix or a
+                quaternion ``(x, y, z, w)``; ``None`` leaves it free (:mod:`~ippo_ctrl.control.task`).
+            tolerance_rad: Per tool axis (x, y, z), or one for all, the orientation error left uncorrected
+                [rad]; ``inf`` frees that axis (default 0).
 
         A target that moves by more than ``hybrid_radius_m`` starts a new reach (the policy leads again in
         hybrid mode); a smaller move, such as a tracked target updated every cycle, continues the current one.
+        The policy leads on position; the task term reaches the orientation where it leads.
         """
         target = _validate.vector(xyz, 3, "target").copy()
         if velocity is not None:
@@ -231,8 +251,9 @@ class Controller:
             speed = self._target_tracker.update(target[None], float(t))[0]
         else:
             speed = np.zeros(3)
+        pose = make_target(target, speed, orientation, tolerance_rad)
         jump = math.inf if self._target is None else float(np.linalg.norm(target - self._target))
-        self._target, self._target_velocity = target, speed
+        self._target, self._target_velocity, self._pose_target = target, speed, pose
         self._scene_issue = self._scene_problem()
         if jump > self.config.hybrid_radius_m:
             self._forget_progress()
@@ -439,8 +460,9 @@ class Controller:
                 self._stalled = True
             self._task_leads = cfg.mode == "model" or self._stalled or distance < radius
             if self._task_leads:
-                task = self._task_term(cmd.q, error)
-                smoothed = self.smoother.track(cmd, self._task_velocity(task))
+                assert self._pose_target is not None
+                task = task_term(self.robot, cmd.q, self._pose_target, cfg)
+                smoothed = self.smoother.track(cmd, task_velocity(task, cfg.task_damping))
         if smoothed is None:
             if self._q_target is None:  # no policy and no command this cycle (a bare shield-mode step): hold
                 self._q_target = cmd.q
@@ -467,27 +489,6 @@ class Controller:
         self._advance_query(out)
         diag = Diagnostics(clearance, result.active, result.solve_time_s, "", queried)
         return JointCommand(out.q, out.qd, out.qdd, status, diag)
-
-    def _task_term(self, q: np.ndarray, error: np.ndarray) -> TaskTerm:
-        """The hybrid mode's task: the TCP velocity ``v = v_t + k (p_t - p_e)`` [m/s] (the target's own
-        velocity fed forward, the correction capped at ``task_speed_m_s``), with the TCP Jacobian at ``q`` and
-        the weight ``task_weight``."""
-        cfg = self.config
-        v = cfg.task_gain_per_s * error
-        speed = float(np.linalg.norm(v))
-        if speed > cfg.task_speed_m_s:
-            v *= cfg.task_speed_m_s / speed
-        v += self._target_velocity
-        return TaskTerm(self.robot.frame_jacobian(q, self.robot.tcp_frame)[:3], v, cfg.task_weight)
-
-    def _task_velocity(self, task: TaskTerm) -> np.ndarray:
-        """The task's joint velocity [rad/s] by damped least squares:
-        ``x = argmin |J x - v|^2 + lambda^2 |x|^2 = J^T (J J^T + lambda^2 I)^-1 v``. When the safety filter
-        finds it blocked, the filter keeps the task instead (``fallback_task``), using the joints the TCP
-        position leaves free."""
-        jac = task.jacobian
-        damping = self.config.task_damping**2 * np.eye(3)
-        return jac.T @ np.linalg.solve(jac @ jac.T + damping, task.velocity)
 
     def _observation(self, q: np.ndarray, target: np.ndarray | None) -> np.ndarray:
         """The policy's observation at joint positions ``q`` [rad] for ``target`` [m] and the obstacles now:
