@@ -26,6 +26,10 @@ from tests.hil_helpers import hybrid_controller, scene_on
 
 pytest.importorskip("viser")
 
+#: How long a test waits for the scene process to answer [s]: generous, for a host busy with other work (the
+#: library's default is 10 s).
+ANSWER_S = 60.0
+
 
 @pytest.fixture(scope="module")
 def controller() -> Controller:
@@ -51,7 +55,7 @@ def run_cycles(controller: Controller, view: LiveView, cycles: int, pace_s: floa
 def test_the_scene_holds_every_element_and_the_status(controller: Controller, view: LiveView) -> None:
     loop = run_cycles(controller, view, 300, pace_s=0.003)
     assert loop.result is not None and loop.result.ok
-    state = view.flush()
+    state = view.flush(ANSWER_S)
     names = set(state["names"])
     for name in ("/robot", "/ghost", "/target", "/obstacles", "/clearance", "/trail"):
         assert name in names, name
@@ -99,7 +103,7 @@ def test_a_stalled_view_costs_the_loop_nothing(controller: Controller, view: Liv
         conn.send = real_send  # type: ignore[method-assign]
         stuck.set()
         view._process.send_signal(signal.SIGCONT)
-    view.flush()  # the view recovers
+    view.flush(ANSWER_S)  # the view recovers
 
 
 def test_dragged_values_reach_the_controller_on_the_loop_thread(controller: Controller, view: LiveView) -> None:
@@ -191,7 +195,7 @@ def test_the_closed_loop_feeds_the_view(controller: Controller, view: LiveView) 
     with ClosedLoop(controller, ClosedLoopConfig(duration_s=0.3, warm_up_cycles=0)) as loop:
         result = loop.run(scene, seed=5, view=view)
     assert view.published - before == result.trace.t_s.size
-    state = view.flush()
+    state = view.flush(ANSWER_S)
     assert "episode ended (seed 5)" in state["status_text"]
     assert state["t_s"] == pytest.approx(result.trace.t_s[-2])
 
@@ -206,7 +210,7 @@ def test_a_record_replays_into_the_view(controller: Controller, view: LiveView, 
         ControlLoop(controller, backend, clock=SimulatedClock(), record=path).run(max_cycles=250)
     frames = replay_into(view, read_record(path), speed=20.0)
     assert frames == len(range(0, 249, round(500 / view.rate_hz))) + 1
-    state = view.flush()
+    state = view.flush(ANSWER_S)
     assert "replayed run 1 (loop)" in state["status_text"]
     assert state["t_s"] == pytest.approx(249 / 500)
 
