@@ -145,16 +145,39 @@ def test_velocity_limit_leaves_room_to_ramp_the_acceleration_down() -> None:
     qd = np.full(6, 1.0)
     lo, hi = bounds_of(velocity, state(qd=qd), joint_params())
     w = LIM.jerk * DT * DT
-    u = hi - qd  # the step toward +v_max: u + u^2 / (2 w) = v_max - qd exactly
-    np.testing.assert_allclose(u + u**2 / (2 * w), LIM.velocity - qd, rtol=1e-12)
+    u = hi - qd  # the step toward +v_max: u + (u + w/2)^2 / (2 w) = v_max - qd exactly
+    np.testing.assert_allclose(u + (u + w / 2) ** 2 / (2 * w), LIM.velocity - qd, rtol=1e-12)
     u = qd - lo
-    np.testing.assert_allclose(u + u**2 / (2 * w), LIM.velocity + qd, rtol=1e-12)
+    np.testing.assert_allclose(u + (u + w / 2) ** 2 / (2 * w), LIM.velocity + qd, rtol=1e-12)
     assert np.all(hi < LIM.velocity) and np.all(hi > qd)  # accelerating to v_max from 1 rad/s: no room left
     lo, hi = bounds_of(velocity, state(qd=LIM.velocity), joint_params())
-    np.testing.assert_array_equal(hi, LIM.velocity)  # at the limit: hold it
+    assert np.all(hi < LIM.velocity) and np.all(hi > LIM.velocity - 0.1 * w)  # at the limit: just under it
     above = bounds_of(velocity, state(qd=LIM.velocity + 0.1), joint_params())[1]
     np.testing.assert_allclose(above, LIM.velocity, rtol=1e-12)  # past it: back to it
     assert velocity.ramp_room(-0.1, 1e-3) == -0.1
+
+
+def test_a_smoother_step_the_velocity_bound_admits_can_still_brake_within_the_limit() -> None:
+    """A command the filter passes unchanged may be the smoother's: its cycle ends at the acceleration
+    ``(x - qd) / dt + j dt / 2`` (constant jerk ``j`` within the cycle). From every velocity short of the limit
+    and the bound's largest step, a brake that then ramps that acceleration to zero at ``j`` peaks within
+    ``v_max``; with the bound that took ``(x - qd) / dt`` for the end acceleration it did not (found by a pose
+    reach whose pause braked to 3.1419 rad/s against pi)."""
+    j, v_max = float(LIM.jerk[0]), float(LIM.velocity[0])
+    w = j * DT * DT
+    gaps = np.concatenate([np.geomspace(1e-9, 1.0, 300), [2.0, 3.0]])
+    worst_new = worst_old = -np.inf
+    for gap in gaps:
+        for rule in ("new", "old"):
+            u = velocity.end_room(gap, w) if rule == "new" else velocity.ramp_room(gap, w)
+            end_acceleration = u / DT + j * DT / 2
+            peak = (v_max - gap) + u + max(end_acceleration, 0.0) ** 2 / (2 * j)
+            if rule == "new":
+                worst_new = max(worst_new, peak - v_max)
+            else:
+                worst_old = max(worst_old, peak - v_max)
+    assert worst_new <= 1e-12
+    assert worst_old > 1e-6  # the check can fail: it does for the end acceleration taken as (x - qd) / dt
 
 
 def test_acceleration_limit_bounds() -> None:
@@ -498,10 +521,11 @@ def test_joint_bounds_stay_feasible_while_accelerating_into_the_velocity_limit(s
     worst = -np.inf
     for k in range(6000):
         _, hi, lb, ub = joint_bounds(q, qd, qdd, *p, yields)
-        if k % 500 == 0:  # the velocity row: room to ramp down, u + u^2 / (2 w) = v_max - qd
+        if k % 500 == 0:  # the velocity row: room to ramp down, u + (u + w/2)^2 / (2 w) = v_max - qd
             u = hi[1] - qd
             ahead = v - qd > 0
-            np.testing.assert_allclose((u + u**2 / (2 * w))[ahead], (v - qd)[ahead], rtol=1e-9, atol=1e-12)
+            room = u + (u + w / 2) ** 2 / (2 * w)
+            np.testing.assert_allclose(room[ahead], (v - qd)[ahead], rtol=1e-9, atol=1e-12)
         worst = max(worst, float(np.max(lb - ub)))
         phase = (k // 1500) % 4  # up, hold the edge, down, back
         x = ub if phase in (0, 1) else lb
