@@ -39,6 +39,7 @@ def controller() -> Controller:
 @pytest.fixture(scope="module")
 def view() -> Any:
     with LiveView(port=18480) as live:
+        live.query(3 * ANSWER_S)  # the scene process has started (its imports and the robot's meshes) before a test
         yield live
 
 
