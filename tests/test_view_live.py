@@ -54,6 +54,7 @@ def run_cycles(controller: Controller, view: LiveView, cycles: int, pace_s: floa
 
 
 def test_the_scene_holds_every_element_and_the_status(controller: Controller, view: LiveView) -> None:
+    before = view.query(ANSWER_S)["frames"]
     loop = run_cycles(controller, view, 300, pace_s=0.003)
     assert loop.result is not None and loop.result.ok
     state = view.flush(ANSWER_S)
@@ -68,8 +69,9 @@ def test_the_scene_holds_every_element_and_the_status(controller: Controller, vi
     assert "**status**" in text and "**active constraints**" in text and "**min clearance**" in text
     assert "run ended: completed" in text
     assert state["errors"] == 0 and state["frames"] >= 1
-    # one TCP point per frame drawn: a loaded host can leave the scene process a single frame in the run
-    assert state["trail_points"] >= min(2, state["frames"])
+    # one TCP point per frame of this run (the arm moves in each): a loaded host can leave the scene process
+    # a single frame in the run
+    assert state["trail_points"] >= min(2, state["frames"] - before)
     distance, kind, *_ = state["witness"]
     assert kind in ("obstacle", "table", "self") and np.isfinite(distance)
     assert state["t_s"] == pytest.approx(299 / 500)
