@@ -142,8 +142,6 @@ class Controller:
         tol = 1 + GUARD_RTOL
         self._guard_v, self._guard_a = self.limits.velocity * tol, self.limits.acceleration * tol
         self._guard_j = self.limits.jerk * self.dt_s * tol + 1e-12
-        self._target: np.ndarray | None = None
-        self._target_velocity = np.zeros(3)
         self._pose_target: PoseTarget | None = None
         self._target_tracker = VelocityTracker()
         self._obstacle_tracker = VelocityTracker()
@@ -208,7 +206,7 @@ class Controller:
     @property
     def target(self) -> np.ndarray | None:
         """The target [m] in the base frame, or ``None`` before :meth:`set_target`."""
-        return None if self._target is None else self._target.copy()
+        return None if self._pose_target is None else self._pose_target.position.copy()
 
     @property
     def target_pose(self) -> PoseTarget | None:
@@ -252,8 +250,9 @@ class Controller:
         else:
             speed = np.zeros(3)
         pose = make_target(target, speed, orientation, tolerance_rad)
-        jump = math.inf if self._target is None else float(np.linalg.norm(target - self._target))
-        self._target, self._target_velocity, self._pose_target = target, speed, pose
+        before = self._pose_target
+        jump = math.inf if before is None else float(np.linalg.norm(target - before.position))
+        self._pose_target = pose
         self._scene_issue = self._scene_problem()
         if jump > self.config.hybrid_radius_m:
             self._forget_progress()
@@ -397,7 +396,7 @@ class Controller:
         if problem and not (self._stop_reason and self._stop_latched):
             self._stop(problem)  # a fault latches, even over a pause
         elif not self._stop_reason and self._scene_issue:  # no target at all is the caller's fault: it latches
-            self._stop(self._scene_issue, world=self._target is not None)
+            self._stop(self._scene_issue, world=self._pose_target is not None)
         if self._stop_reason and not self._stop_latched and self._world_clear(cmd):
             self._carry_on()
         if self._stop_reason:
@@ -428,9 +427,9 @@ class Controller:
     def _scene_problem(self) -> str:
         if self.config.mode == "shield":  # the caller's commands: no target
             return ""
-        if self._target is None:
+        if self._pose_target is None:
             return "no target: call set_target(xyz) first"
-        return target_problem(self.robot, self.collision, self._target, self._need)
+        return target_problem(self.robot, self.collision, self._pose_target.position, self._need)
 
     def _run(self, cmd: MotionState) -> JointCommand:
         cfg = self.config
@@ -449,9 +448,9 @@ class Controller:
         smoothed, task = None, None
         if self._reference is not None:
             smoothed = self._reference(cmd)
-        elif cfg.mode in ("hybrid", "model") and self._target is not None:
+        elif cfg.mode in ("hybrid", "model") and self._pose_target is not None:
             self.robot.forward(cmd.q)
-            error = self._target - self.robot.tcp_position_now()
+            error = self._pose_target.position - self.robot.tcp_position_now()
             distance = float(np.linalg.norm(error))
             radius = cfg.hybrid_radius_m * (HYBRID_EXIT_FACTOR if self._task_leads else 1.0)
             if distance < self._best_error_m - cfg.stall_progress_m:
@@ -460,7 +459,6 @@ class Controller:
                 self._stalled = True
             self._task_leads = cfg.mode == "model" or self._stalled or distance < radius
             if self._task_leads:
-                assert self._pose_target is not None
                 task = task_term(self.robot, cmd.q, self._pose_target, cfg)
                 smoothed = self.smoother.track(cmd, task_velocity(task, cfg.task_damping))
         if smoothed is None:
@@ -498,7 +496,7 @@ class Controller:
     def _policy_query(self, q: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray] | None]:
         """The policy's query at joint positions ``q`` [rad], one piece per item: the observation, the network,
         then :attr:`clearance_layer` (when the policy has one) and the answer ``(q, action)``; ``None`` before."""
-        obs = self._observation(q, self._target)
+        obs = self._observation(q, None if self._pose_target is None else self._pose_target.position)
         yield None
         layer = self.clearance_layer
         action = self.policy.act(obs) if layer is None else self.policy.act_network(obs)

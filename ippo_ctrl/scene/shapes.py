@@ -15,10 +15,11 @@ shapes of the same kind and size, so that a scene update that only moves them is
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Union
+from typing import Self, Union
 
 import numpy as np
 
@@ -61,8 +62,27 @@ def _center_text(center: np.ndarray) -> str:
     return ", ".join(f"{v:.3f}" for v in center)
 
 
+class _Posed:
+    """``moved_to`` and ``with_velocity`` for a shape whose fields are its dimensions, ``center``, ``rotation``
+    (unless :attr:`_TURNS` is false: a sphere looks the same in every orientation) and ``velocity``: a copy
+    through the constructor, which checks the new values."""
+
+    _TURNS = True
+
+    def moved_to(self, center: np.ndarray, rotation: np.ndarray | None = None) -> Self:
+        """The same shape (dimensions, velocity) at a new centre [m], and orientation if given (a shape that
+        does not turn ignores it)."""
+        if rotation is None or not self._TURNS:
+            return dataclasses.replace(self, center=center)  # type: ignore[type-var]
+        return dataclasses.replace(self, center=center, rotation=rotation)  # type: ignore[type-var]
+
+    def with_velocity(self, velocity: np.ndarray) -> Self:
+        """The same shape moving at ``velocity`` [m/s]."""
+        return dataclasses.replace(self, velocity=velocity)  # type: ignore[type-var]
+
+
 @dataclass(frozen=True, eq=False)
-class Sphere:
+class Sphere(_Posed):
     """A spherical obstacle.
 
     Attributes:
@@ -75,6 +95,7 @@ class Sphere:
     center: np.ndarray
     radius: float = 0.025
     velocity: np.ndarray = field(default_factory=_zero)
+    _TURNS = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "center", _frozen(_validate.vector(self.center, 3, "Sphere.center").copy()))
@@ -96,20 +117,12 @@ class Sphere:
         """``("sphere", radius)``."""
         return ("sphere", self.radius)
 
-    def moved_to(self, center: np.ndarray, rotation: np.ndarray | None = None) -> Sphere:
-        """The same sphere (radius, velocity) at a new centre [m]; ``rotation`` is ignored."""
-        return Sphere(center, self.radius, self.velocity)
-
-    def with_velocity(self, velocity: np.ndarray) -> Sphere:
-        """The same sphere moving at ``velocity`` [m/s]."""
-        return Sphere(self.center, self.radius, velocity)
-
     def __repr__(self) -> str:
         return f"Sphere(center=({_center_text(self.center)}), radius={self.radius:.3f})"
 
 
 @dataclass(frozen=True, eq=False)
-class Box:
+class Box(_Posed):
     """A box: ``size`` [m] its full extents along its own x, y and z axes, centred on ``center``.
 
     Attributes:
@@ -143,21 +156,13 @@ class Box:
         """``("box", *size)``."""
         return ("box", *self.size.tolist())
 
-    def moved_to(self, center: np.ndarray, rotation: np.ndarray | None = None) -> Box:
-        """The same box at a new centre [m] (and orientation, if given)."""
-        return Box(center, self.size, self.rotation if rotation is None else rotation, self.velocity)
-
-    def with_velocity(self, velocity: np.ndarray) -> Box:
-        """The same box moving at ``velocity`` [m/s]."""
-        return Box(self.center, self.size, self.rotation, velocity)
-
     def __repr__(self) -> str:
         s = ", ".join(f"{v:.3f}" for v in self.size)
         return f"Box(center=({_center_text(self.center)}), size=({s}))"
 
 
 @dataclass(frozen=True, eq=False)
-class Capsule:
+class Capsule(_Posed):
     """A capsule: the points within ``radius`` of a segment of ``length`` along its own z axis, centred on
     ``center`` (its cap centres at ``center +- rotation[:, 2] * length / 2``).
 
@@ -188,20 +193,12 @@ class Capsule:
         """``("capsule", radius, length)``."""
         return ("capsule", self.radius, self.length)
 
-    def moved_to(self, center: np.ndarray, rotation: np.ndarray | None = None) -> Capsule:
-        """The same capsule at a new centre [m] (and orientation, if given)."""
-        return Capsule(center, self.radius, self.length, self.rotation if rotation is None else rotation, self.velocity)
-
-    def with_velocity(self, velocity: np.ndarray) -> Capsule:
-        """The same capsule moving at ``velocity`` [m/s]."""
-        return Capsule(self.center, self.radius, self.length, self.rotation, velocity)
-
     def __repr__(self) -> str:
         return f"Capsule(center=({_center_text(self.center)}), radius={self.radius:.3f}, length={self.length:.3f})"
 
 
 @dataclass(frozen=True, eq=False)
-class Cylinder:
+class Cylinder(_Posed):
     """A solid cylinder of ``radius`` and ``length`` along its own z axis, centred on ``center``.
 
     Attributes:
@@ -230,15 +227,6 @@ class Cylinder:
     def geometry_key(self) -> tuple:
         """``("cylinder", radius, length)``."""
         return ("cylinder", self.radius, self.length)
-
-    def moved_to(self, center: np.ndarray, rotation: np.ndarray | None = None) -> Cylinder:
-        """The same cylinder at a new centre [m] (and orientation, if given)."""
-        rot = self.rotation if rotation is None else rotation
-        return Cylinder(center, self.radius, self.length, rot, self.velocity)
-
-    def with_velocity(self, velocity: np.ndarray) -> Cylinder:
-        """The same cylinder moving at ``velocity`` [m/s]."""
-        return Cylinder(self.center, self.radius, self.length, self.rotation, velocity)
 
     def __repr__(self) -> str:
         return f"Cylinder(center=({_center_text(self.center)}), radius={self.radius:.3f}, length={self.length:.3f})"
