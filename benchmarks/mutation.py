@@ -811,7 +811,10 @@ def write_report(paths: Paths, tree_state: dict[str, Any], note: str = "") -> di
     modules = {}
     for module in MODULES:
         summary = summarise(module, paths)
-        if summary is None:
+        earlier = old.get("modules", {}).get(module.name)
+        if summary is None or (summary["mutants"]["run"] == 0 and earlier and earlier["mutants"]["run"]):
+            if earlier is not None:  # its sessions are gone (a new work copy): keep what was measured
+                modules[module.name] = earlier
             continue
         before = old.get("modules", {}).get(module.name, {}).get("before")
         if before is not None:
