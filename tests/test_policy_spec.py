@@ -117,7 +117,7 @@ def test_the_controller_maps_actions_with_the_action_spec_bit_for_bit(tmp_path: 
             q = rng.uniform(c.limits.lower, c.limits.upper)
             action = rng.uniform(-2 * bound, 2 * bound, 6)
             expected = hand_joint_target(
-                q, action, mode, -bound, bound, 0.1, UR5E.limits.velocity, 0.05, c._q_low, c._q_high
+                q, action, mode, -bound, bound, 0.1, UR5E.limits.velocity, 0.05, c.q_low, c.q_high
             )
             np.testing.assert_array_equal(c._joint_target(q, action), expected)
 

@@ -133,8 +133,8 @@ class Controller:
         )
         self.dt_s = 1.0 / config.control_rate_hz
         margin = config.safety.position_margin_rad
-        self._q_low = self.limits.lower + margin
-        self._q_high = self.limits.upper - margin
+        #: The joint range commands keep [rad]: the limits less ``safety.position_margin_rad``.
+        self.q_low, self.q_high = self.limits.lower + margin, self.limits.upper - margin
         self.collision = CollisionModel(robot)
         self.safety_filter = SafetyFilter(robot, self.collision, self.limits, config.safety)
         self.smoother = Smoother(self.limits, self.dt_s)
@@ -146,8 +146,6 @@ class Controller:
         self._target_tracker = VelocityTracker()
         self._obstacle_tracker = VelocityTracker()
         self._need = {kind: getattr(config.safety, f"{kind}_clearance_m") for kind in ("obstacle", "table", "self")}
-        #: Shield mode: this cycle's smoothed command from the last one, set by :class:`~ippo_ctrl.control.Shield`.
-        self._reference: Callable[[MotionState], MotionState] | None = None
         #: The policy's observation (its spec, ``config.far_distance_m`` for empty slots if set), the mapping of
         #: its action to a joint target, its clearance layer as the controller applies it (the obstacles' rows
         #: alone, which the observation gives: the table and self pairs are the safety filter's, kept every
@@ -361,8 +359,11 @@ class Controller:
 
     # -- the cycle --------------------------------------------------------------------------------------------
 
-    def step(self, state: RobotState) -> JointCommand:
-        """One control cycle: the command for the next ``1 / control_rate_hz`` seconds (see the module docs)."""
+    def step(self, state: RobotState, reference: Callable[[MotionState], MotionState] | None = None) -> JointCommand:
+        """One control cycle: the command for the next ``1 / control_rate_hz`` seconds (see the module docs).
+
+        ``reference`` (shield mode, :class:`~ippo_ctrl.control.Shield`): this cycle's smoothed command from the
+        last command, given in place of the policy and the task term; the filter and the guard follow as ever."""
         nq, cfg = self.robot.nq, self.config
         problem = ""
         try:
@@ -402,7 +403,7 @@ class Controller:
         if self._stop_reason:
             return self._brake(cmd, ())
         try:
-            return self._run(cmd)
+            return self._run(cmd, reference)
         except IppoCtrlError as exc:  # Ruckig, malformed policy output, ...: never escape the loop
             self._stop(f"{type(exc).__name__}: {exc}")
             return self._brake(cmd, ())
@@ -431,7 +432,7 @@ class Controller:
             return "no target: call set_target(xyz) first"
         return target_problem(self.robot, self.collision, self._pose_target.position, self._need)
 
-    def _run(self, cmd: MotionState) -> JointCommand:
+    def _run(self, cmd: MotionState, reference: Callable[[MotionState], MotionState] | None) -> JointCommand:
         cfg = self.config
         queried = self.policy is not None and (self._cycle % self.policy_period == 0 or self._q_target is None)
         if queried:
@@ -446,8 +447,8 @@ class Controller:
             self._q_target = self._joint_target(q_seen, action)
         self._cycle += 1
         smoothed, task = None, None
-        if self._reference is not None:
-            smoothed = self._reference(cmd)
+        if reference is not None:
+            smoothed = reference(cmd)
         elif cfg.mode in ("hybrid", "model") and self._pose_target is not None:
             self.robot.forward(cmd.q)
             error = self._pose_target.position - self.robot.tcp_position_now()
@@ -517,7 +518,7 @@ class Controller:
     def _joint_target(self, q: np.ndarray, action: np.ndarray) -> np.ndarray:
         """The joint target [rad] of ``action`` at ``q`` [rad] (:meth:`ActionSpec.joint_target`), within the
         joint range less ``position_margin_rad``."""
-        return self.action_spec.joint_target(q, action, self._q_low, self._q_high, self.robot.limits.velocity)
+        return self.action_spec.joint_target(q, action, self.q_low, self.q_high, self.robot.limits.velocity)
 
     def _brake(self, cmd: MotionState, active: tuple[str, ...]) -> JointCommand:
         """One cycle of the controlled stop from the last command (status stopping, stopped, paused or fault)."""

@@ -96,11 +96,7 @@ class Shield:
             raise InvalidInputError("Shield.step takes exactly one of position= or velocity=")
         controller, limited = self.controller, []
         kind, value = ("position", position) if position is not None else ("velocity", velocity)
-        controller._reference = lambda cmd: self._follow(cmd, kind, value, limited)
-        try:
-            command = controller.step(state)
-        finally:
-            controller._reference = None
+        command = controller.step(state, reference=lambda cmd: self._follow(cmd, kind, value, limited))
         limited += [label for label in command.diagnostics.active if label not in limited]
         if command.status in ("stopping", "stopped", "paused", "fault"):
             limited.append(f"stop: {command.diagnostics.reason}")
@@ -118,7 +114,7 @@ class Shield:
             limited.append(f"command: {exc}")
             return c.smoother.track(cmd, np.zeros(nq))
         if kind == "position":
-            clipped = np.clip(ref, c._q_low, c._q_high)
+            clipped = np.clip(ref, c.q_low, c.q_high)
             out = c.smoother.step(cmd, clipped)
             off = np.any(np.abs(out.q - clipped) > SMOOTHING_TOL_RAD)
         else:
