@@ -7,6 +7,7 @@ import pytest
 
 from ippo_ctrl import Sphere
 from ippo_ctrl.robot import CollisionModel, RobotModel
+from ippo_ctrl.robot.pairs import Distances
 from ippo_ctrl.scene.sampling import START_Q
 
 
@@ -201,15 +202,24 @@ def test_gripper_counts_as_wrist_3(robot: RobotModel) -> None:
     assert CollisionModel(robot, [at_fingers]).obstacle_distances(q)[0] > 0.05
 
 
-@pytest.mark.parametrize("count", [20, 200])
+def assert_names_the_nearest_pair(model: CollisionModel, every: Distances) -> None:
+    """``min_distance``'s pair (:attr:`CollisionModel.nearest_pair`, named) is the nearest of ``every`` pair
+    (up to GJK's tolerance: a pair within 2e-6 m of the smallest distance counts as nearest)."""
+    pair = model.nearest_pair
+    assert pair >= 0
+    assert every.distance[pair] <= float(every.distance.min()) + 2e-6
+    info = model.pairs[pair]
+    assert model.nearest_pair_name() == f"{info.capsule}-{info.other}"
+
+
+@pytest.mark.parametrize("count", [3, 20, 200])
 def test_the_broadphase_keeps_every_near_pair_and_the_exact_minimum(robot: RobotModel, count: int) -> None:
     """Past ``BROADPHASE_FROM`` obstacles, ``near_set`` and ``min_distance`` cull by bounds: the pairs inside the
     influence distance (widened per pair and per obstacle) and the smallest distance must be those of every
-    pair, as ``all_distances`` gives them (which visits every pair)."""
-    from ippo_ctrl.robot.collision import BROADPHASE_FROM
+    pair, as ``all_distances`` gives them (which visits every pair); and ``min_distance`` names its pair. Up
+    to ``BROADPHASE_FROM`` obstacles (3 here) the same must hold without the cull."""
     from ippo_ctrl.scene.shapes import Box, Capsule
 
-    assert count > BROADPHASE_FROM
     rng = np.random.default_rng(31 + count)
     for _ in range(15):
         q = rng.uniform(-np.pi, np.pi, robot.nq)
@@ -225,6 +235,7 @@ def test_the_broadphase_keeps_every_near_pair_and_the_exact_minimum(robot: Robot
         model = CollisionModel(robot, shapes)
         every = model.all_distances(q)
         assert model.min_distance(q) == pytest.approx(float(every.distance.min()), abs=2e-6)
+        assert_names_the_nearest_pair(model, every)
         widen = rng.uniform(0.0, 0.1, count)
         per_pair = rng.uniform(0.0, 0.05, len(model.pairs))
         nearest, near = model.near_set(q, 0.1, obstacle_reach_m=widen, pair_reach_m=per_pair)

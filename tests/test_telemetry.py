@@ -72,6 +72,7 @@ def test_loop_record_holds_every_cycle_as_the_run_saw_it(controller: Controller,
         row = run.rows["/controller"][k]
         assert (row["status"], row["reason"], tuple(row["active"])) == (cycle.command.status, diag.reason, diag.active)
         assert row["min_clearance_m"] == diag.min_clearance_m and row["fresh"] == cycle.fresh
+        assert row["clearance_pair"] == diag.clearance_pair and "-" in diag.clearance_pair  # its pair, named
         assert row["t_s"] == cycle.t_s and row["state_t_s"] == cycle.state.t
         assert run.rows["/timing"][k]["missed"] == cycle.missed
     series = loop.series()

@@ -486,7 +486,8 @@ class Controller:
             return self._brake(cmd, result.active)
         self._cmd = out
         self._advance_query(out)
-        diag = Diagnostics(clearance, result.active, result.solve_time_s, "", queried)
+        pair = self.collision.nearest_pair_name()  # the guard's clearance query just ran
+        diag = Diagnostics(clearance, result.active, result.solve_time_s, "", queried, pair)
         return JointCommand(out.q, out.qd, out.qdd, status, diag)
 
     def _observation(self, q: np.ndarray, target: np.ndarray | None) -> np.ndarray:
@@ -544,7 +545,8 @@ class Controller:
         if failure:
             status, reason = "fault", f"{reason}; the brake fails the final guard: {failure}"
         self._cmd = out
-        diag = Diagnostics(clearance, active, 0.0, reason, False)
+        pair = "" if math.isnan(clearance) else self.collision.nearest_pair_name()
+        diag = Diagnostics(clearance, active, 0.0, reason, False, pair)
         return JointCommand(out.q, out.qd, out.qdd, status, diag)
 
     def _guard(self, out: MotionState, prev: MotionState, check_clearance: bool) -> tuple[str, float]:

@@ -35,6 +35,8 @@ class Diagnostics(NamedTuple):
         reason: Why the controller is stopping or stopped ('' when running).
         policy_queried: Whether a new policy action took effect in this cycle (its query may have run over the
             cycles before: see :class:`~ippo_ctrl.control.Controller`).
+        clearance_pair: The pair ``min_clearance_m`` belongs to, ``"<capsule>-<other>"`` (for example
+            ``"forearm_tube-obstacle_1"``, ``"wrist_3-table"``); '' when unknown.
     """
 
     min_clearance_m: float
@@ -42,6 +44,7 @@ class Diagnostics(NamedTuple):
     solve_time_s: float
     reason: str
     policy_queried: bool
+    clearance_pair: str = ""
 
 
 class JointCommand(NamedTuple):

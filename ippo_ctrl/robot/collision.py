@@ -62,7 +62,7 @@ class _Group:
     order) and their rows in :attr:`CollisionModel.pairs` (``members``); ``obstacle`` is the obstacle's
     index, or -1 for the table and self groups."""
 
-    __slots__ = ("data", "gm", "kind", "members", "obstacle", "own", "results")
+    __slots__ = ("data", "gm", "kind", "members", "obstacle", "own", "results", "row_of")
 
     def __init__(
         self, gm: pin.GeometryModel, active: Sequence[int], members: Sequence[int], kind: str, obstacle: int
@@ -71,9 +71,21 @@ class _Group:
         self.data = _geometry_data(gm, active, signed=True)
         self.results = list(self.data.distanceResults)  # a plain list: cheaper to index than the bound vector
         self.members = tuple(members)
+        self.row_of = [-1] * len(self.results)  # per pair of gm: its row of CollisionModel.pairs (-1: inactive)
+        for a, m in zip(active, members, strict=True):
+            self.row_of[a] = m
         self.own = [self.results[a] for a in active]
         self.kind = kind
         self.obstacle = obstacle
+
+
+def _closer(model: pin.Model, data: pin.Data, group: _Group, nearest: float, row: int) -> tuple[float, int]:
+    """``group``'s distances at the placements in ``data``: its smallest distance [m] and pair row where that
+    is below ``nearest``, else ``(nearest, row)`` as given."""
+    pin.updateGeometryPlacements(model, data, group.gm, group.data)
+    i = pin.computeDistances(group.gm, group.data)
+    d = group.results[i].min_distance
+    return (d, group.row_of[i]) if d < nearest else (nearest, row)
 
 
 def _geometry_data(gm: pin.GeometryModel, active: Sequence[int], signed: bool) -> pin.GeometryData:
@@ -185,6 +197,8 @@ class CollisionModel:
         self.table = table
         self.self_collision = self_collision
         self._obstacles: tuple[Obstacle, ...] = ()
+        #: The pair of the last :meth:`min_distance` (a row of :attr:`pairs`; -1: none).
+        self.nearest_pair = -1
         self._lever = _levers(robot)  # pair_speeds' table: it depends on the robot alone
         self._capsule_objects = [_capsule_object(robot, c) for c in robot.capsules]
         feature_links = {link for group in robot.collision_layout.feature_links.values() for link in group}
@@ -554,25 +568,31 @@ class CollisionModel:
     def min_distance(self, q: object) -> float:
         """Smallest signed distance [m] over all pairs (``inf`` when there are none); exact, with or without
         the broadphase (which visits the obstacles in the order of their bounds and stops at the first whose
-        bound is no smaller than the distance found)."""
+        bound is no smaller than the distance found). Its pair is then :attr:`nearest_pair` (a row of
+        :attr:`pairs`, -1 for none) and :meth:`nearest_pair_name` names it."""
         q = self.robot.check_q(q)
         model, data = self.robot.model, self.robot.data
         pin.forwardKinematics(model, data, q)
-        nearest = math.inf
+        nearest, row = math.inf, -1
         for group in self._robot_groups:
-            pin.updateGeometryPlacements(model, data, group.gm, group.data)
-            nearest = min(nearest, group.results[pin.computeDistances(group.gm, group.data)].min_distance)
+            nearest, row = _closer(model, data, group, nearest, row)
         groups = self._obstacle_groups
         if len(groups) <= BROADPHASE_FROM:
             for group in groups:
-                pin.updateGeometryPlacements(model, data, group.gm, group.data)
-                nearest = min(nearest, group.results[pin.computeDistances(group.gm, group.data)].min_distance)
-            return float(nearest)
-        bound = self._lower_bounds()
-        for k in np.argsort(bound).tolist():
-            if bound[k] >= nearest:
-                break
-            group = groups[k]
-            pin.updateGeometryPlacements(model, data, group.gm, group.data)
-            nearest = min(nearest, group.results[pin.computeDistances(group.gm, group.data)].min_distance)
+                nearest, row = _closer(model, data, group, nearest, row)
+        else:
+            bound = self._lower_bounds()
+            for k in np.argsort(bound).tolist():
+                if bound[k] >= nearest:
+                    break
+                nearest, row = _closer(model, data, groups[k], nearest, row)
+        self.nearest_pair = row
         return float(nearest)
+
+    def nearest_pair_name(self) -> str:
+        """The pair of the last :meth:`min_distance`, as ``"<capsule>-<other>"`` (``"forearm_tube-obstacle_1"``,
+        ``"wrist_3-table"``); '' when there was none."""
+        if self.nearest_pair < 0:
+            return ""
+        info = self.pairs[self.nearest_pair]
+        return f"{info.capsule}-{info.other}"
