@@ -268,3 +268,46 @@ def test_timestamps_that_run_backwards_or_jump_are_faults(scripted: ScriptedPoli
     for _ in range(5):
         cmd = c2.step(RobotState(Q0, np.zeros(6)))
     assert cmd.status == "ok"
+
+
+def ruckig_brake_way(v: float, a: float, a_max: float, j_max: float, dt: float = 2e-4) -> tuple[float, float]:
+    """Ruckig's own time-optimal brake of one joint from (v, a) to rest, sampled every ``dt``: the way to the
+    point farthest along the motion and the way to rest [rad], signed as the motion."""
+    from ruckig import ControlInterface, InputParameter, OutputParameter, Result, Ruckig
+
+    otg, inp, out = Ruckig(1, dt), InputParameter(1), OutputParameter(1)
+    inp.control_interface = ControlInterface.Velocity
+    inp.current_position, inp.current_velocity, inp.current_acceleration = [0.0], [v], [a]
+    inp.target_velocity, inp.target_acceleration = [0.0], [0.0]
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [10.0], [a_max], [j_max]
+    sign = np.sign(v) if v else np.sign(a)
+    far = 0.0
+    while otg.update(inp, out) == Result.Working:
+        far = max(far, sign * out.new_position[0])
+        out.pass_to_input(inp)
+    return sign * max(far, sign * out.new_position[0]), out.new_position[0]
+
+
+def test_brake_travel_bounds_ruckigs_brake_and_finds_where_it_turns_back() -> None:
+    """The evasion check's brake model against Ruckig's own brake: the farthest point is never short of
+    Ruckig's, and where an acceleration that brakes too hard makes the joint overshoot rest and turn back, both
+    turn back and come to rest at the same place."""
+    from ippo_ctrl.safety.evasion import brake_travel
+
+    rng = np.random.default_rng(7)
+    turned = 0
+    for _ in range(200):
+        a_max, j_max = 8.0, float(rng.choice([50.0, 100.0]))
+        v, a = float(rng.uniform(-0.8, 0.8)), float(rng.uniform(-a_max, a_max))
+        far, rest = (
+            float(w[0]) for w in brake_travel(np.array([v]), np.array([a]), np.array([a_max]), np.array([j_max]))
+        )
+        r_far, r_rest = ruckig_brake_way(v, a, a_max, j_max)
+        sign = np.sign(v) if v else np.sign(a)
+        assert sign * far >= sign * r_far - 1e-6, (v, a, far, r_far)
+        if abs(v) < a * a / (2 * j_max) and v * a < 0:  # it overshoots rest
+            turned += 1
+            assert far != rest and rest == pytest.approx(r_rest, abs=2e-5), (v, a, rest, r_rest)
+        else:
+            assert sign * rest >= sign * r_rest - 1e-6, (v, a, rest, r_rest)
+    assert turned >= 10

@@ -42,6 +42,39 @@ def stopping_time_s(qd: np.ndarray, qdd: np.ndarray, a_max: np.ndarray, j_max: n
     return float(np.max(np.abs(qdd) / j_max + a_max / j_max + speed / a_max))
 
 
+def _stop_way(speed: np.ndarray, a_max: np.ndarray, j_max: np.ndarray) -> np.ndarray:
+    """The way [rad] a jerk-limited brake from ``speed`` [rad/s] (>= 0) at zero acceleration covers: the
+    deceleration ramps up to ``a_max`` (or as far as the speed needs), holds and ramps back down."""
+    full = speed >= a_max**2 / j_max
+    return np.where(full, speed * (speed / a_max + a_max / j_max) / 2, speed * np.sqrt(speed / j_max))
+
+
+def brake_travel(
+    qd: np.ndarray, qdd: np.ndarray, a_max: np.ndarray, j_max: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per joint, the way [rad] of a jerk-limited brake from velocity ``qd`` [rad/s] and acceleration ``qdd``
+    [rad/s^2], signed as the motion: ``(farthest, rest)``, the way to the point farthest along the motion and
+    the way to where the joint comes to rest. First the acceleration ramps to zero at ``j_max``: one that
+    pushes the motion on adds ``a^2 / (2 j)`` to the speed; one that brakes takes ``a^2 / (2 j)`` from it, and
+    where that is more than the speed the joint turns back (a jerk-limited brake that comes in too hard
+    overshoots rest). Then the brake of :func:`_stop_way` from the speed left. Where the acceleration brakes
+    but the joint does not turn back, the way is overestimated (the deceleration is let go before it is
+    built up again)."""
+    sign = np.where(qd != 0.0, np.sign(qd), np.sign(qdd))
+    speed, a = np.abs(qd), sign * qdd  # a > 0 pushes on
+    ramp_s = np.abs(a) / j_max
+    first = speed * ramp_s + a * ramp_s**2 / 2 - np.sign(a) * j_max * ramp_s**3 / 6
+    left = speed + np.sign(a) * a**2 / (2 * j_max)  # negative: the joint turns back
+    back = left < 0.0
+    # Turning back: the farthest point is where the speed crosses zero during the ramp (t = the root of
+    # speed + a t + j t^2 / 2 = 0 with a < 0, the earlier one).
+    t0 = np.where(back, (-a - np.sqrt(np.maximum(a**2 - 2 * j_max * speed, 0.0))) / j_max, 0.0)
+    crossing = speed * t0 + a * t0**2 / 2 + j_max * t0**3 / 6
+    rest = first + np.where(back, -1.0, 1.0) * _stop_way(np.abs(left), a_max, j_max)
+    farthest = np.where(back, crossing, rest)
+    return sign * farthest, sign * rest
+
+
 def stops_in_time(
     near: NearSet,
     shift: np.ndarray,

@@ -40,7 +40,13 @@ from ippo_ctrl.safety.constraints import (
 )
 from ippo_ctrl.safety.constraints.pairs import CLEARANCE_BUFFER_M, DamperParams
 from ippo_ctrl.safety.constraints.pairs import rows as pair_rows
-from ippo_ctrl.safety.evasion import approach_shift, next_distances, stopping_time_s, stops_in_time
+from ippo_ctrl.safety.evasion import (
+    approach_shift,
+    brake_travel,
+    next_distances,
+    stopping_time_s,
+    stops_in_time,
+)
 from ippo_ctrl.safety.qp import (
     FEASIBILITY_TOL,
     QP,
@@ -465,11 +471,49 @@ class SafetyFilter:
                 stop_s = stopping_time_s(x, (x - state.qd) / cfg.dt_s, self.limits.acceleration, jerk)
                 stop_s += cfg.protective_reaction_s
                 clearance = self._need[obstacle.LABEL] + CLEARANCE_BUFFER_M / 4
-                if not stops_in_time(near, shift, g, x, stop_s, clearance, cfg.approach_speed_m_s):
+                if not (
+                    stops_in_time(near, shift, g, x, stop_s, clearance, cfg.approach_speed_m_s)
+                    and self._brake_keeps_clear(state, x, jerk, stop_s, clearance)
+                ):
                     why = "no evasion could still stop before an obstacle arrives"
                     continue
             return sol._replace(solve_time_s=spent_s), label
         return QPSolution("infeasible", None, spent_s, why), ""
+
+    def _brake_keeps_clear(
+        self, state: MotionState, x: np.ndarray, jerk: np.ndarray, stop_s: float, clearance_m: float
+    ) -> bool:
+        """Whether the brake that would follow the command ``x`` [rad/s] keeps every obstacle outside
+        ``clearance_m`` [m] where the arm passes halfway through it, where it turns back (a brake that came in
+        too hard overshoots rest) and where it comes to rest (:func:`~ippo_ctrl.safety.evasion.brake_travel`),
+        against each obstacle as it moves for the whole ``stop_s`` [s] (half of it for the halfway point: a
+        brake whose speed falls from the start covers the first half of its way in less than half its time).
+        With the arm held at one configuration, the distance between a convex capsule and a convex obstacle
+        moving on a straight line is convex in time, so it stays above its tangent: the distance now less the
+        time times the approach along today's normal there (:func:`~ippo_ctrl.safety.evasion.approach_shift`;
+        at least ``approach_speed_m_s``) bounds it from below. This catches what the first-order check at the
+        present configuration misses: an arm whose brake, still speeding up while its acceleration ramps down,
+        turns its link toward the obstacle."""
+        cfg, collision = self.config, self.collision
+        dt = cfg.dt_s
+        q1 = state.q + dt * x
+        farthest, rest = brake_travel(x, (x - state.qd) / dt, self.limits.acceleration, jerk)
+        velocities = collision.obstacle_velocities
+        speed = float(np.sqrt(np.max(np.einsum("ij,ij->i", velocities, velocities), initial=0.0)))
+        reach = clearance_m + max(speed, cfg.approach_speed_m_s) * stop_s + CLEARANCE_BUFFER_M
+        # (the way, by when the arm is there [s]): a brake that slows down covers half its way in half its time
+        samples = [(farthest / 2, stop_s / 2), (farthest, stop_s)]
+        if np.any(farthest != rest):
+            samples.append((rest, stop_s))
+        for way, by_s in samples:
+            q = np.clip(q1 + way, self.limits.lower, self.limits.upper)
+            _, near = collision.near_set(q, reach)
+            start, stop = near.bounds.get(obstacle.LABEL, (0, 0))
+            if stop > start:
+                approach = np.maximum(-approach_shift(near, velocities)[start:stop], cfg.approach_speed_m_s)
+                if np.any(near.distance[start:stop] - approach * by_s < clearance_m):
+                    return False
+        return True
 
     def brake(self, state: MotionState, x_brake: np.ndarray) -> FilterResult:
         """The controlled stop's next velocity: closest to ``x_brake`` [rad/s] (the smoother's brake) with every
