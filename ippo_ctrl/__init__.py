@@ -24,7 +24,7 @@ from ippo_ctrl.exceptions import (
 from ippo_ctrl.policy.policy import Policy
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.safety.filter import SafetyConfig
-from ippo_ctrl.scene.shapes import Box, Capsule, ConvexMesh, Cylinder, HalfSpace, Sphere
+from ippo_ctrl.scene.shapes import Box, Capsule, ConvexMesh, Cylinder, HalfSpace, PointCloud, Sphere
 
 __version__ = "0.2.0"
 
@@ -42,6 +42,7 @@ __all__ = [
     "InvalidInputError",
     "IppoCtrlError",
     "JointCommand",
+    "PointCloud",
     "Policy",
     "RobotModel",
     "RobotState",

@@ -26,6 +26,14 @@ from its ``center`` to each capsule's segment, less the capsule's radius and the
 under the smallest exact distance found so far (for ``min_distance``, taken in the order of the bounds) reach
 Coal, so the cost of a cycle follows the obstacles near the arm, not the scene's size.
 
+**Point clouds.** A :class:`~ippo_ctrl.scene.shapes.PointCloud` has no Coal geometry: its group evaluates
+the same pairs (every capsule against the cloud, rows ``c * n + k`` as for any obstacle) with the compiled
+kernel of :mod:`ippo_ctrl.robot.cloud` over its voxel spheres, and hands the callers results that read as
+Coal's do. Every query visits a group through one interface (:mod:`ippo_ctrl.robot.groups`: a
+:class:`~ippo_ctrl.robot.groups.CoalGroup` or a :class:`~ippo_ctrl.robot.groups.CloudGroup`), so no query has
+a branch of its own for clouds. A new cloud in place of a cloud (any other obstacle unchanged) swaps the
+cloud's arrays in: no model is rebuilt and :attr:`CollisionModel.pairs` stays the same object.
+
 Distances are between surfaces (capsule and sphere radii included) and signed: negative when the shapes
 overlap (for overlapping convex shapes, minus the penetration depth). The paper measures from the obstacle
 centre to the link's centre line; ours is that distance minus both radii, which is what a clearance means
@@ -42,10 +50,12 @@ import numpy as np
 import pinocchio as pin
 
 from ippo_ctrl.exceptions import InvalidInputError
+from ippo_ctrl.robot.cloud import CapsuleSegments
 from ippo_ctrl.robot.geometry import CapsuleGeometry
+from ippo_ctrl.robot.groups import CloudGroup, CoalGroup, coal_shape, model_key, placement
 from ippo_ctrl.robot.model import RobotModel
 from ippo_ctrl.robot.pairs import KINDS, Distances, NearPair, NearSet, PairInfo
-from ippo_ctrl.scene.shapes import Box, Capsule, ConvexMesh, Cylinder, HalfSpace, Obstacle, Sphere, check_obstacles
+from ippo_ctrl.scene.shapes import HalfSpace, Obstacle, PointCloud, check_obstacles
 
 __all__ = ["KINDS", "TABLE_TOP", "CollisionModel", "Distances", "NearPair", "NearSet", "PairInfo"]
 
@@ -57,47 +67,14 @@ TABLE_TOP = HalfSpace.table_top(0.0)
 BROADPHASE_FROM = 8
 
 
-class _Group:
-    """One group of pairs: its geometry model and data, the Coal results of its active pairs (``own``, in
-    order) and their rows in :attr:`CollisionModel.pairs` (``members``); ``obstacle`` is the obstacle's
-    index, or -1 for the table and self groups."""
-
-    __slots__ = ("data", "gm", "kind", "members", "obstacle", "own", "results", "row_of")
-
-    def __init__(
-        self, gm: pin.GeometryModel, active: Sequence[int], members: Sequence[int], kind: str, obstacle: int
-    ) -> None:
-        self.gm = gm
-        self.data = _geometry_data(gm, active, signed=True)
-        self.results = list(self.data.distanceResults)  # a plain list: cheaper to index than the bound vector
-        self.members = tuple(members)
-        self.row_of = [-1] * len(self.results)  # per pair of gm: its row of CollisionModel.pairs (-1: inactive)
-        for a, m in zip(active, members, strict=True):
-            self.row_of[a] = m
-        self.own = [self.results[a] for a in active]
-        self.kind = kind
-        self.obstacle = obstacle
-
-
-def _closer(model: pin.Model, data: pin.Data, group: _Group, nearest: float, row: int) -> tuple[float, int]:
+def _closer(
+    model: pin.Model, data: pin.Data, group: CoalGroup | CloudGroup, nearest: float, row: int
+) -> tuple[float, int]:
     """``group``'s distances at the placements in ``data``: its smallest distance [m] and pair row where that
     is below ``nearest``, else ``(nearest, row)`` as given."""
-    pin.updateGeometryPlacements(model, data, group.gm, group.data)
-    i = pin.computeDistances(group.gm, group.data)
+    i = group.compute(model, data, nearest, True)
     d = group.results[i].min_distance
     return (d, group.row_of[i]) if d < nearest else (nearest, row)
-
-
-def _geometry_data(gm: pin.GeometryModel, active: Sequence[int], signed: bool) -> pin.GeometryData:
-    """A ``GeometryData`` of ``gm`` with only the pairs ``active`` on (signed distances if asked)."""
-    gd = pin.GeometryData(gm)
-    if signed:
-        for req in gd.distanceRequests:
-            req.enable_signed_distance = True
-    gd.deactivateAllCollisionPairs()
-    for index in active:
-        gd.activateCollisionPair(index)
-    return gd
 
 
 def _levers(robot: RobotModel) -> np.ndarray:
@@ -145,34 +122,6 @@ def _end_sphere_object(robot: RobotModel, capsule: CapsuleGeometry, end: str) ->
     )
 
 
-def coal_shape(obstacle: Obstacle) -> coal.ShapeBase:
-    """The Coal shape of an obstacle, in the obstacle's own frame (:func:`placement` places it)."""
-    if isinstance(obstacle, Sphere):
-        return coal.Sphere(obstacle.radius)
-    if isinstance(obstacle, Box):
-        return coal.Box(*obstacle.size.tolist())  # Coal takes the full edge lengths
-    if isinstance(obstacle, Capsule):
-        return coal.Capsule(obstacle.radius, obstacle.length)  # and the full length of the segment
-    if isinstance(obstacle, Cylinder):
-        return coal.Cylinder(obstacle.radius, obstacle.length)
-    if isinstance(obstacle, ConvexMesh):
-        cloud = coal.StdVec_Vec3s()
-        for p in obstacle.vertices:
-            cloud.append(p)
-        return coal.Convex.convexHull(cloud, False, None)
-    if isinstance(obstacle, HalfSpace):
-        return coal.Halfspace(np.asarray(obstacle.normal), float(obstacle.offset))
-    raise InvalidInputError(f"not an obstacle shape: {type(obstacle).__name__}")
-
-
-def placement(obstacle: Obstacle) -> pin.SE3:
-    """Where an obstacle's Coal shape sits in the base frame (the identity for a half-space, which Coal places
-    by its own normal and offset)."""
-    if isinstance(obstacle, HalfSpace):
-        return pin.SE3.Identity()
-    return pin.SE3(np.asarray(obstacle.rotation), np.asarray(obstacle.center))
-
-
 class CollisionModel:
     """Coal geometry of a robot plus obstacles and a table half-space.
 
@@ -213,6 +162,10 @@ class CollisionModel:
         self._capsule_radius = np.array([c.radius for c in robot.capsules])
         self._joints = sorted(set(self._capsule_joint))
         self._joint_of_capsule = np.array([self._joints.index(j) for j in self._capsule_joint], dtype=int)
+        # The point clouds' kernels place the same segments (ippo_ctrl.robot.cloud), once per query's q.
+        self._segments = CapsuleSegments(
+            robot.model, np.array(self._capsule_joint), self._capsule_pos, self._capsule_axis, self._capsule_radius
+        )
         self._build_robot()
         self._build(check_obstacles(obstacles))
 
@@ -285,24 +238,26 @@ class CollisionModel:
         self._pair_other_capsule = np.array(
             [capsule_index.get(p.other, n_caps) if p.kind == "self" else n_caps for p in pairs], dtype=int
         )
-        every = range(n_caps)
-        self._obstacle_groups = [
-            _Group(self._obstacle_model(k, o), every, [c * n + k for c in every], "obstacle", k)
-            for k, o in enumerate(obstacles)
-        ]
+        self._obstacle_groups = [self._obstacle_group(k, o, n) for k, o in enumerate(obstacles)]
         offset = n * n_caps
         robot_groups = []
         for kind in ("table", "self"):
             active = self._robot_active[kind]
             if active:
                 members = [offset + i for i, p in enumerate(self._robot_pairs) if p.kind == kind]
-                robot_groups.append(_Group(self._robot_gm, active, members, kind, -1))
+                robot_groups.append(CoalGroup(self._robot_gm, active, members, kind, -1))
         self._robot_groups = robot_groups
         self._groups = [*self._obstacle_groups, *robot_groups]  # in KINDS order
-        # d_obs: per obstacle, a GeometryData with only the (feature-link capsule, obstacle) pairs on.
-        self._feature_data = [_geometry_data(g.gm, self._feature_capsules, signed=False) for g in self._obstacle_groups]
-        self._feature_results = [list(gd.distanceResults) for gd in self._feature_data]
         self._set_obstacle_state(obstacles)
+
+    def _obstacle_group(self, k: int, obstacle: Obstacle, n: int) -> CoalGroup | CloudGroup:
+        """Obstacle ``k``'s group (of ``n`` obstacles): every capsule ``c`` against it, rows ``c * n + k``, with
+        the feature links' pairs for ``d_obs``; a cloud's is computed by its kernel, any other shape's by Coal."""
+        every = range(len(self._capsule_objects))
+        members = [c * n + k for c in every]
+        if isinstance(obstacle, PointCloud):
+            return CloudGroup(obstacle, self._segments, members, k, self._feature_capsules)
+        return CoalGroup(self._obstacle_model(k, obstacle), every, members, "obstacle", k, self._feature_capsules)
 
     # -- obstacles and table ----------------------------------------------------------------------------------------
 
@@ -313,18 +268,18 @@ class CollisionModel:
         return self._obstacles
 
     def set_obstacles(self, obstacles: Sequence[Obstacle]) -> None:
-        """Replace the obstacles. The same count, kinds and sizes (``geometry_key``): only the poses change
-        (cheap); else the obstacles' models are rebuilt (linear in their count)."""
+        """Replace the obstacles. The same count, kinds and sizes (``geometry_key``; any point cloud in place of
+        a point cloud): only the poses change, and a cloud's arrays (cheap: no model is rebuilt and
+        :attr:`pairs` stays the same); else the obstacles' models are rebuilt (linear in their count)."""
         obstacles = check_obstacles(obstacles)
         same_shape = len(obstacles) == len(self._obstacles) and all(
-            new.geometry_key == old.geometry_key for new, old in zip(obstacles, self._obstacles, strict=True)
+            model_key(new) == model_key(old) for new, old in zip(obstacles, self._obstacles, strict=True)
         )
         if not same_shape:
             self._build(obstacles)
             return
-        last = len(self._capsule_objects)  # each obstacle's object follows the capsules in its model
         for group, obs in zip(self._obstacle_groups, obstacles, strict=True):
-            group.gm.geometryObjects[last].placement = placement(obs)
+            group.place(obs)
         self._set_obstacle_state(obstacles)
 
     def _set_obstacle_state(self, obstacles: tuple[Obstacle, ...]) -> None:
@@ -344,17 +299,7 @@ class CollisionModel:
 
     def surface_distances(self, point: np.ndarray) -> np.ndarray:
         """Per obstacle, the signed distance [m] from ``point`` (3,) [m] to its surface (negative inside)."""
-        probe = coal.Sphere(1e-9)
-        where = coal.Transform3s(np.eye(3), np.asarray(point, dtype=float))
-        request = coal.DistanceRequest()
-        request.enable_signed_distance = True
-        out = np.empty(len(self._obstacles))
-        last = len(self._capsule_objects)
-        for k, group in enumerate(self._obstacle_groups):
-            obj = group.gm.geometryObjects[last]
-            pose = coal.Transform3s(obj.placement.rotation, obj.placement.translation)
-            out[k] = coal.distance(obj.geometry, pose, probe, where, request, coal.DistanceResult()) + 1e-9
-        return out
+        return np.array([group.surface_distance(point) for group in self._obstacle_groups], dtype=float)
 
     # -- queries --------------------------------------------------------------------------------------------------
 
@@ -394,7 +339,7 @@ class CollisionModel:
         """Per obstacle, its nearest (feature link, obstacle) pair at ``q``: the distance [m], the witness point
         on the link [m], Coal's normal from the link toward the obstacle, and the link's frame id (array)."""
         capsule = self._nearest_capsules(q)
-        nearest = [self._feature_results[k][c] for k, c in enumerate(capsule)]
+        nearest = [group.feature_results[c] for group, c in zip(self._obstacle_groups, capsule, strict=True)]
         n = len(capsule)
         rows = [c * n + k for k, c in enumerate(capsule)]
         return (
@@ -408,23 +353,22 @@ class CollisionModel:
         """Per obstacle, Coal's result for its nearest (feature link, obstacle) pair at ``q`` (live views,
         valid until the next query)."""
         # results[k][capsule[k]] for each obstacle k; map is the cheapest form of it on this hot path
-        return list(map(list.__getitem__, self._feature_results, self._nearest_capsules(q)))
+        every = [group.feature_results for group in self._obstacle_groups]
+        return list(map(list.__getitem__, every, self._nearest_capsules(q)))
 
     def _nearest_capsules(self, q: np.ndarray) -> list[int]:
-        """Per obstacle, the capsule of its nearest (feature link, obstacle) pair at ``q``; the results of
-        ``_feature_results`` hold their distances afterwards. The hot path of every env step and control
-        cycle: one Pinocchio call per obstacle does the work (the first also runs FK into the robot's
-        ``data``)."""
+        """Per obstacle, the capsule of its nearest (feature link, obstacle) pair at ``q``; each group's
+        ``feature_results`` hold their distances afterwards. The hot path of every env step and control
+        cycle: one call per obstacle does the work (the first also runs FK into the robot's ``data``)."""
         model, data = self.robot.model, self.robot.data
-        if not self._feature_data:
+        groups = self._obstacle_groups
+        if not groups:
             pin.forwardKinematics(model, data, q)
             return []
-        groups = self._obstacle_groups
-        first = pin.computeDistances(model, data, groups[0].gm, self._feature_data[0], q)
-        index = [first]
-        for group, gd in zip(groups[1:], self._feature_data[1:], strict=True):
-            pin.updateGeometryPlacements(model, data, group.gm, gd)
-            index.append(pin.computeDistances(group.gm, gd))
+        self._segments.at(q)
+        index = [groups[0].nearest_feature(model, data, q)]
+        for group in groups[1:]:
+            index.append(group.nearest_feature(model, data))
         return index
 
     def all_distances(self, q: object) -> Distances:
@@ -432,11 +376,11 @@ class CollisionModel:
         q = self.robot.check_q(q)
         model, data = self.robot.model, self.robot.data
         pin.forwardKinematics(model, data, q)
+        self._segments.at(q)
         k = len(self.pairs)
         out = Distances(np.empty(k), np.empty((k, 3)), np.empty((k, 3)), np.empty((k, 3)), self.pairs)
         for group in self._groups:
-            pin.updateGeometryPlacements(model, data, group.gm, group.data)
-            pin.computeDistances(group.gm, group.data)
+            group.compute(model, data)
             for row, res in zip(group.members, group.own, strict=True):
                 out.distance[row] = res.min_distance
                 out.point_robot[row] = res.getNearestPoint1()
@@ -471,6 +415,7 @@ class CollisionModel:
             pin.updateFramePlacements(model, data)
         else:
             pin.forwardKinematics(model, data, q)
+        self._segments.at(q)
         nearest = math.inf
         groups = self._groups
         if len(self._obstacle_groups) > BROADPHASE_FROM:
@@ -493,20 +438,20 @@ class CollisionModel:
         normal: list[np.ndarray] = []
         bounds: dict[str, tuple[int, int]] = {}
         for group in groups:
-            gm, gd, kind, obstacle = group.gm, group.data, group.kind, group.obstacle
-            pin.updateGeometryPlacements(model, data, gm, gd)
-            best = group.results[pin.computeDistances(gm, gd)].min_distance
-            if best < nearest:
-                nearest = best
+            kind, obstacle = group.kind, group.obstacle
             reach_k = influence_m
             if obstacle_reach_m is not None and obstacle >= 0:
                 reach_k += obstacle_reach_m[obstacle]
             own = None
             if pair_reach_m is not None:
                 own = (pair_reach_m[list(group.members)] + reach_k).tolist()
-                if best >= max(own):
-                    continue
-            elif best >= reach_k:
+                cutoff = max(own)
+            else:
+                cutoff = reach_k
+            best = group.results[group.compute(model, data, cutoff)].min_distance
+            if best < nearest:
+                nearest = best
+            if best >= cutoff:
                 continue
             start = bounds[kind][0] if kind in bounds else len(index)
             both = kind == "self"  # the other witness point moves only for self pairs; else p_o = p_r + d n
@@ -573,6 +518,7 @@ class CollisionModel:
         q = self.robot.check_q(q)
         model, data = self.robot.model, self.robot.data
         pin.forwardKinematics(model, data, q)
+        self._segments.at(q)
         nearest, row = math.inf, -1
         for group in self._robot_groups:
             nearest, row = _closer(model, data, group, nearest, row)

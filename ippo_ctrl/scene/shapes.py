@@ -1,16 +1,21 @@
 """Obstacle shapes in the robot's base frame: spheres (the paper's obstacles), boxes, capsules, cylinders,
-convex meshes and half-spaces (a table, a wall).
+convex meshes, half-spaces (a table, a wall) and point clouds (a depth camera's, as voxel spheres).
 
 Each shape is placed by a pose, its ``center`` [m] (the origin of the shape's own frame, in the base frame)
 and its ``rotation`` (3x3, the shape's axes in the base frame), and moves with a linear ``velocity`` [m/s]:
 every point of it moves at that velocity (a shape that turns is given as successive poses, each with its
 linear velocity). The safety filter, the final guard and the policy's distance features see every shape
-through Coal's distances (:mod:`ippo_ctrl.robot.collision`).
+through Coal's distances (:mod:`ippo_ctrl.robot.collision`), and a point cloud through a compiled kernel of
+its own (:mod:`ippo_ctrl.robot.cloud`).
 
 Every shape has the same small interface, :data:`Obstacle`: ``center``, ``rotation``, ``velocity``,
 ``moved_to(center, rotation=None)``, ``with_velocity(velocity)``, ``bounding_radius`` (the radius of a
 sphere around ``center`` that holds the shape; ``inf`` for a half-space) and ``geometry_key`` (equal for two
 shapes of the same kind and size, so that a scene update that only moves them is cheap).
+
+The module runs over 600 lines: every shape, its checks and its plain-data form (:func:`shape_to_dict`,
+:func:`shape_from_dict`) are one concept and are read side by side; the point cloud, with its voxelisation,
+is the longest of them.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Self, Union
+from typing import NamedTuple, Self, Union
 
 import numpy as np
 
@@ -432,11 +437,336 @@ class HalfSpace:
         return HalfSpace(self.normal, self.offset, velocity)
 
 
+#: A point cloud's cells are cubes of this many voxels along each axis, and its blocks cubes of this many
+#: cells (:class:`PointCloud`).
+CELL_VOXELS = 2
+BLOCK_CELLS = 4
+
+
+class _Voxels(NamedTuple):
+    """What a :class:`PointCloud` and its moved copies share: the voxel centres in the cloud's own frame,
+    sorted by block and by cell within a block, and the cells and blocks (own frame too)."""
+
+    offsets: np.ndarray  # (m, 3) [m]: voxel centres relative to the cloud's centre, in its own axes
+    cell_start: np.ndarray  # (c + 1,): cell i holds offsets[cell_start[i] : cell_start[i + 1]]
+    cell_offsets: np.ndarray  # (c, 3) [m]: each cell's centre, like offsets
+    cell_radii: np.ndarray  # (c,) [m]: the radius about it that holds the cell's voxel spheres
+    block_start: np.ndarray  # (b + 1,): block i holds the cells block_start[i] to block_start[i + 1]
+    block_offsets: np.ndarray  # (b, 3) [m]: each block's centre, like offsets
+    block_radii: np.ndarray  # (b,) [m]: the radius about it that holds the block's voxel spheres
+    radius: float  # [m]: every voxel sphere's
+    bounding_radius: float  # [m]: about the cloud's centre, holding every sphere
+    resolution_m: float
+    inflation_m: float
+    point_count: int
+
+
+class PointCloud:
+    """A depth camera's (or any) point cloud as a set of voxel spheres: the obstacle the cloud's points are.
+
+    **Resolution.** The points are binned once, on construction, into the base frame's grid of cubes of edge
+    ``resolution_m``, whose corners lie at integer multiples of it (cube ``i`` along x holds the points with
+    ``floor(x / resolution_m) = i``). Each occupied cube (a *voxel*) becomes a sphere about its centre.
+
+    **Inflation.** Every sphere has the radius :attr:`sphere_radius` = ``resolution_m * sqrt(3) / 2 +
+    inflation_m``: a voxel's circumscribed sphere, grown by ``inflation_m`` (a margin for the sensor's noise,
+    or for what it cannot see). So every input point lies inside some sphere, at least ``inflation_m`` from
+    its surface (the cloud is conservative), and the spheres reach at most ``resolution_m * sqrt(3) +
+    inflation_m`` beyond the nearest point. The filter's clearance is kept to the spheres.
+
+    The cloud's own frame has its origin :attr:`center` at the middle of the voxel centres' bounding box and
+    its axes :attr:`rotation` (the base frame's at construction); :meth:`moved_to` carries the spheres along
+    rigidly, and every one moves at :attr:`velocity`. For the distance queries the voxels are also grouped
+    into cells of :data:`CELL_VOXELS` voxels per edge and the cells into blocks of :data:`BLOCK_CELLS` cells
+    per edge, each cell and block with a sphere that holds its voxel spheres (:attr:`cell_centers`,
+    :attr:`cell_radii`, :attr:`block_centers`, :attr:`block_radii`), so that a block far from the arm costs
+    one bound, and a cell far from it one more. Build a cloud off the control loop's thread (tens of ms for
+    100,000 points); handing it to ``set_obstacles`` then only swaps its arrays in when the scene's other
+    obstacles are unchanged.
+
+    Args:
+        points: The points [m], shape (n, 3), n >= 1, finite, in the base frame.
+        resolution_m: The voxel edge [m], > 0 (default 0.02).
+        inflation_m: Added to every sphere's radius [m], >= 0 (default 0).
+        velocity: Linear velocity of every point [m/s], shape (3,) (default zero).
+    """
+
+    __slots__ = ("_blocks", "_cells", "_center", "_rotation", "_spheres", "_velocity", "_voxels")
+
+    def __init__(
+        self,
+        points: np.ndarray,
+        resolution_m: float = 0.02,
+        inflation_m: float = 0.0,
+        velocity: np.ndarray | None = None,
+    ) -> None:
+        try:
+            pts = np.asarray(points, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise InvalidInputError(f"PointCloud.points must be an (n, 3) array of numbers. Got: {points!r}") from exc
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise InvalidInputError(f"PointCloud.points must have shape (n, 3). Got shape {pts.shape}")
+        if pts.shape[0] == 0:
+            raise InvalidInputError("PointCloud.points is empty: a cloud needs at least one point")
+        if not np.all(np.isfinite(pts)):
+            bad = int(np.flatnonzero(~np.all(np.isfinite(pts), axis=1))[0])
+            raise InvalidInputError(f"PointCloud.points must be finite. Got {pts[bad].tolist()} at row {bad}")
+        res = _validate.positive(resolution_m, "PointCloud.resolution_m")
+        inflation = _non_negative(inflation_m, "PointCloud.inflation_m")
+        # Column by column: numpy's reductions and broadcasts over a trailing axis of 3 are slow.
+        columns = [pts[:, i] / res for i in range(3)]
+        low = np.floor([c.min() for c in columns])
+        dims = np.floor([c.max() for c in columns]) - low + 1.0
+        if float(np.prod(dims)) >= 2.0**62:
+            raise InvalidInputError(
+                f"PointCloud.points span {(dims * res).tolist()} m: too many voxels of {res} m to index; "
+                "give a coarser resolution_m or drop the far points"
+            )
+        # floor(x / res) - low: x / res - low >= 0, so truncation is the floor (an integer less cannot round across).
+        ix, iy, iz = ((c - k).astype(np.int64) for c, k in zip(columns, low.tolist(), strict=True))
+        ny, nz = int(dims[1]), int(dims[2])
+        key = np.sort((ix * ny + iy) * nz + iz)  # one int64 per point: sorting it is fast, np.unique(axis=0) not
+        key = key[np.concatenate([[True], key[1:] != key[:-1]])]  # the occupied voxels, each once
+        occupied = np.stack([key // (ny * nz), (key // nz) % ny, key % nz], axis=1)
+        centers = (occupied + low + 0.5) * res
+        mid = (centers.min(axis=0) + centers.max(axis=0)) / 2
+        radius = res * math.sqrt(3.0) / 2 + inflation
+        voxels = _voxel_tree(centers - mid, res, radius, inflation, pts.shape[0])
+        speed = _velocity(np.zeros(3) if velocity is None else velocity, "PointCloud.velocity")
+        self._set(voxels, _frozen(mid), _IDENTITY, speed)
+
+    @classmethod
+    def from_voxels(
+        cls,
+        voxels: np.ndarray,
+        resolution_m: float = 0.02,
+        inflation_m: float = 0.0,
+        center: np.ndarray | None = None,
+        rotation: np.ndarray | None = None,
+        velocity: np.ndarray | None = None,
+    ) -> PointCloud:
+        """The cloud whose voxel centres are ``voxels`` [m] (m, 3), in its own frame (:attr:`voxels`), placed
+        at ``center`` [m] with ``rotation``: what :func:`shape_to_dict` writes. The voxels are taken as they
+        are (not binned again), so a moved cloud reads back the same."""
+        try:
+            local = np.asarray(voxels, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise InvalidInputError(f"PointCloud voxels must be an (m, 3) array. Got: {voxels!r}") from exc
+        if local.ndim != 2 or local.shape[1] != 3 or local.shape[0] == 0 or not np.all(np.isfinite(local)):
+            raise InvalidInputError(f"PointCloud voxels must be a finite (m, 3) array, m >= 1. Got shape {local.shape}")
+        res = _validate.positive(resolution_m, "PointCloud.resolution_m")
+        inflation = _non_negative(inflation_m, "PointCloud.inflation_m")
+        radius = res * math.sqrt(3.0) / 2 + inflation
+        out = object.__new__(cls)
+        out._set(
+            _voxel_tree(local.copy(), res, radius, inflation, local.shape[0]),
+            _frozen(_validate.vector(np.zeros(3) if center is None else center, 3, "PointCloud.center").copy()),
+            _rotation(rotation, "PointCloud.rotation"),
+            _velocity(np.zeros(3) if velocity is None else velocity, "PointCloud.velocity"),
+        )
+        return out
+
+    def _set(self, voxels: _Voxels, center: np.ndarray, rotation: np.ndarray, velocity: np.ndarray) -> None:
+        """Fill the slots: ``voxels`` shared, placed at ``center`` with ``rotation`` (the base-frame arrays)."""
+        self._voxels, self._center, self._rotation, self._velocity = voxels, center, rotation, velocity
+        for name, local in (
+            ("_spheres", voxels.offsets),
+            ("_cells", voxels.cell_offsets),
+            ("_blocks", voxels.block_offsets),
+        ):
+            placed = local + center if rotation is _IDENTITY else local @ rotation.T + center
+            setattr(self, name, _frozen(np.ascontiguousarray(placed)))
+
+    # -- the shape interface --------------------------------------------------------------------------------------
+
+    @property
+    def center(self) -> np.ndarray:
+        """The origin of the cloud's frame [m]: the middle of its voxel centres' bounding box when built."""
+        return self._center
+
+    @property
+    def rotation(self) -> np.ndarray:
+        """The cloud's axes in the base frame, 3x3 (the identity when built from points)."""
+        return self._rotation
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """Linear velocity of every point [m/s], shape (3,)."""
+        return self._velocity
+
+    @property
+    def bounding_radius(self) -> float:
+        """The radius [m] about :attr:`center` that holds every voxel sphere."""
+        return self._voxels.bounding_radius
+
+    @property
+    def geometry_key(self) -> tuple:
+        """``("cloud", id of the voxel array)``: two clouds share a key when one was moved from the other (a
+        new cloud, even of the same points, has its own)."""
+        return ("cloud", id(self._voxels.offsets))
+
+    def moved_to(self, center: np.ndarray, rotation: np.ndarray | None = None) -> PointCloud:
+        """The same spheres carried rigidly to a new centre [m] (and orientation, if given); it shares the
+        voxel arrays."""
+        out = object.__new__(PointCloud)
+        out._set(
+            self._voxels,
+            _frozen(_validate.vector(center, 3, "PointCloud.center").copy()),
+            self._rotation if rotation is None else _rotation(rotation, "PointCloud.rotation"),
+            self._velocity,
+        )
+        return out
+
+    def with_velocity(self, velocity: np.ndarray) -> PointCloud:
+        """The same cloud moving at ``velocity`` [m/s]."""
+        out = object.__new__(PointCloud)
+        for name in ("_voxels", "_center", "_rotation", "_spheres", "_cells", "_blocks"):
+            setattr(out, name, getattr(self, name))
+        out._velocity = _velocity(velocity, "PointCloud.velocity")
+        return out
+
+    # -- the spheres ------------------------------------------------------------------------------------------
+
+    @property
+    def resolution_m(self) -> float:
+        """The voxel edge [m]."""
+        return self._voxels.resolution_m
+
+    @property
+    def inflation_m(self) -> float:
+        """What every sphere's radius has beyond a voxel's circumscribed sphere [m]."""
+        return self._voxels.inflation_m
+
+    @property
+    def sphere_radius(self) -> float:
+        """Every voxel sphere's radius [m]: ``resolution_m * sqrt(3) / 2 + inflation_m``."""
+        return self._voxels.radius
+
+    @property
+    def sphere_centers(self) -> np.ndarray:
+        """The voxel spheres' centres in the base frame [m], shape (m, 3), grouped by block."""
+        return self._spheres
+
+    @property
+    def voxels(self) -> np.ndarray:
+        """The voxel centres in the cloud's own frame [m], shape (m, 3) (relative to :attr:`center`, along
+        :attr:`rotation`'s axes), in the order of :attr:`sphere_centers`."""
+        return self._voxels.offsets
+
+    @property
+    def voxel_count(self) -> int:
+        """The number of voxels (spheres)."""
+        return int(self._voxels.offsets.shape[0])
+
+    @property
+    def point_count(self) -> int:
+        """The number of points the cloud was built from (its voxel count when read back from voxels)."""
+        return self._voxels.point_count
+
+    @property
+    def cell_start(self) -> np.ndarray:
+        """Cell ``i`` holds the spheres ``cell_start[i]`` to ``cell_start[i + 1]`` of :attr:`sphere_centers`,
+        shape (c + 1,)."""
+        return self._voxels.cell_start
+
+    @property
+    def cell_centers(self) -> np.ndarray:
+        """Each cell's centre in the base frame [m], shape (c, 3)."""
+        return self._cells
+
+    @property
+    def cell_radii(self) -> np.ndarray:
+        """Each cell's radius [m] about its centre, holding its voxel spheres, shape (c,)."""
+        return self._voxels.cell_radii
+
+    @property
+    def block_start(self) -> np.ndarray:
+        """Block ``i`` holds the cells ``block_start[i]`` to ``block_start[i + 1]``, shape (b + 1,)."""
+        return self._voxels.block_start
+
+    @property
+    def block_centers(self) -> np.ndarray:
+        """Each block's centre in the base frame [m], shape (b, 3)."""
+        return self._blocks
+
+    @property
+    def block_radii(self) -> np.ndarray:
+        """Each block's radius [m] about its centre, holding its voxel spheres, shape (b,)."""
+        return self._voxels.block_radii
+
+    def __repr__(self) -> str:
+        return (
+            f"PointCloud(center=({_center_text(self._center)}), voxels={self.voxel_count}, "
+            f"resolution_m={self.resolution_m:.3f}, inflation_m={self.inflation_m:.3f})"
+        )
+
+
+def _non_negative(value: object, name: str) -> float:
+    """``value`` as a finite float >= 0, else :class:`InvalidInputError`."""
+    try:
+        out = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{name} must be a number >= 0. Got: {value!r}") from exc
+    if not math.isfinite(out) or out < 0.0:
+        raise InvalidInputError(f"{name} must be a finite number >= 0. Got: {value!r}")
+    return out
+
+
+def _voxel_tree(offsets: np.ndarray, resolution_m: float, radius: float, inflation_m: float, points: int) -> _Voxels:
+    """The voxel centres ``offsets`` (m, 3) [m] (the cloud's own frame) sorted into cells of
+    :data:`CELL_VOXELS` voxels per edge and those into blocks of :data:`BLOCK_CELLS` cells per edge, with each
+    cell's and block's centre (the middle of its voxel centres' bounding box) and the radius about it that
+    holds its spheres of ``radius`` [m]."""
+    cell = np.floor(offsets / (CELL_VOXELS * resolution_m)).astype(np.int64)
+    cell -= cell.min(axis=0)
+    block = cell // BLOCK_CELLS  # on integers: every cell lies in one block
+    cell_key, block_key = _grid_key(cell), _grid_key(block)
+    order = np.lexsort((cell_key, block_key))
+    offsets, cell_key, block_key = offsets[order], cell_key[order], block_key[order]
+    cell_first = np.flatnonzero(np.diff(cell_key) != 0) + 1
+    cell_starts = np.concatenate([[0], cell_first]).astype(np.int64)
+    block_first = np.flatnonzero(np.diff(block_key[cell_starts]) != 0) + 1  # in cells
+    block_starts = np.concatenate([[0], block_first]).astype(np.int64)
+    cell_mid, cell_radii = _bounding_spheres(offsets, cell_starts, radius)
+    block_mid, block_radii = _bounding_spheres(offsets, cell_starts[block_starts], radius)
+    return _Voxels(
+        _frozen(offsets),
+        _frozen(np.append(cell_starts, offsets.shape[0])),
+        _frozen(cell_mid),
+        _frozen(cell_radii),
+        _frozen(np.append(block_starts, cell_starts.shape[0])),
+        _frozen(block_mid),
+        _frozen(block_radii),
+        radius,
+        float(np.linalg.norm(offsets, axis=1).max()) + radius,
+        resolution_m,
+        inflation_m,
+        points,
+    )
+
+
+def _grid_key(index: np.ndarray) -> np.ndarray:
+    """One int64 per row of non-negative grid indices ``index`` (n, 3), equal for equal rows."""
+    dims = index.max(axis=0) + 1
+    return (index[:, 0] * dims[1] + index[:, 1]) * dims[2] + index[:, 2]
+
+
+def _bounding_spheres(points: np.ndarray, starts: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """For the runs of ``points`` (m, 3) [m] that begin at ``starts``, each run's middle (of its bounding box)
+    and the radius [m] about it that holds the spheres of ``radius`` [m] around its points."""
+    low = np.minimum.reduceat(points, starts, axis=0)
+    high = np.maximum.reduceat(points, starts, axis=0)
+    middle = (low + high) / 2
+    counts = np.diff(np.append(starts, points.shape[0]))
+    spread = np.linalg.norm(points - np.repeat(middle, counts, axis=0), axis=1)
+    return middle, np.maximum.reduceat(spread, starts) + radius
+
+
 #: Any obstacle shape.
-Obstacle = Union[Sphere, Box, Capsule, Cylinder, ConvexMesh, HalfSpace]  # noqa: UP007 (isinstance needs it)
+Obstacle = Union[Sphere, Box, Capsule, Cylinder, ConvexMesh, HalfSpace, PointCloud]  # noqa: UP007 (isinstance needs it)
 
 #: The obstacle classes, for ``isinstance`` checks.
-OBSTACLE_TYPES: tuple[type, ...] = (Sphere, Box, Capsule, Cylinder, ConvexMesh, HalfSpace)
+OBSTACLE_TYPES: tuple[type, ...] = (Sphere, Box, Capsule, Cylinder, ConvexMesh, HalfSpace, PointCloud)
 
 
 def check_obstacles(obstacles: object, name: str = "obstacles") -> tuple[Obstacle, ...]:
@@ -457,17 +787,30 @@ SHAPE_NAMES: dict[type, str] = {
     Cylinder: "cylinder",
     ConvexMesh: "mesh",
     HalfSpace: "halfspace",
+    PointCloud: "cloud",
 }
 
 
 def shape_to_dict(obstacle: Obstacle) -> dict:
     """An obstacle as plain JSON-able data: ``type`` (:data:`SHAPE_NAMES`), its dimensions, ``center``,
     ``rotation`` (3x3 rows, left out when it is the identity) and ``velocity`` [m, m/s];
-    :func:`shape_from_dict` reads it back."""
+    :func:`shape_from_dict` reads it back. A point cloud is its voxel spheres: ``voxels`` (their centres in the
+    cloud's own frame, :attr:`PointCloud.voxels`), ``radius`` (:attr:`PointCloud.sphere_radius`),
+    ``resolution_m`` and ``inflation_m``."""
     kind = SHAPE_NAMES[type(obstacle)]
     out: dict = {"type": kind}
     if isinstance(obstacle, HalfSpace):
         out.update(normal=obstacle.normal.tolist(), offset=obstacle.offset)
+    elif isinstance(obstacle, PointCloud):
+        out.update(
+            voxels=obstacle.voxels.tolist(),
+            radius=obstacle.sphere_radius,
+            resolution_m=obstacle.resolution_m,
+            inflation_m=obstacle.inflation_m,
+            center=obstacle.center.tolist(),
+        )
+        if obstacle.rotation is not _IDENTITY and not np.array_equal(obstacle.rotation, _IDENTITY):
+            out["rotation"] = obstacle.rotation.tolist()
     else:
         out["center"] = obstacle.center.tolist()
         if isinstance(obstacle, Sphere):
@@ -500,6 +843,11 @@ def shape_from_dict(data: dict) -> Obstacle:
         "cylinder": (Cylinder, ("center", "radius", "length"), ("rotation", "velocity")),
         "mesh": (ConvexMesh, ("vertices",), ("center", "rotation", "velocity")),
         "halfspace": (HalfSpace, ("normal", "offset"), ("velocity",)),
+        "cloud": (
+            _cloud_from_dict,
+            ("voxels", "resolution_m"),
+            ("radius", "inflation_m", "center", "rotation", "velocity"),
+        ),
     }
     if kind not in makers:
         raise InvalidInputError(f"unknown obstacle type {kind!r}; known: {', '.join(makers)}")
@@ -512,3 +860,23 @@ def shape_from_dict(data: dict) -> Obstacle:
             + (f"missing {', '.join(missing)}" if missing else f"unknown {', '.join(unknown)}")
         )
     return cls(**fields)
+
+
+def _cloud_from_dict(
+    voxels: object,
+    resolution_m: float,
+    radius: float | None = None,
+    inflation_m: float = 0.0,
+    center: object = None,
+    rotation: object = None,
+    velocity: object = None,
+) -> PointCloud:
+    """:meth:`PointCloud.from_voxels` of :func:`shape_to_dict`'s data; a ``radius`` that is given must be the
+    one ``resolution_m`` and ``inflation_m`` make."""
+    cloud = PointCloud.from_voxels(voxels, resolution_m, inflation_m, center, rotation, velocity)  # type: ignore[arg-type]
+    if radius is not None and not math.isclose(float(radius), cloud.sphere_radius, rel_tol=1e-9, abs_tol=1e-12):
+        raise InvalidInputError(
+            f"a cloud's radius must be resolution_m * sqrt(3) / 2 + inflation_m = {cloud.sphere_radius!r}. "
+            f"Got: {radius!r}"
+        )
+    return cloud

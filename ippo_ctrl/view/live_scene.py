@@ -9,10 +9,10 @@ browser goes back as ``("target", xyz)`` and ``("obstacle", index, xyz)``.
 
 **The obstacles** are drawn by shape (:func:`add_obstacle_node`): a sphere as an icosphere, a box as a box,
 capsules and cylinders as triangle meshes (``trimesh.creation``, which yourdfpy brings), a convex mesh as its
-hull's triangles, and a half-space as a translucent square of :data:`HALF_SPACE_SIDE_M` on its boundary
-plane, centred on the plane's point nearest the base. Each is placed from its ``center`` and ``rotation``; a
-frame whose obstacles differ from the last only in their poses moves the nodes, any other change rebuilds the
-nodes that changed (:func:`draw_key`).
+hull's triangles, a half-space as a translucent square of :data:`HALF_SPACE_SIDE_M` on its boundary plane,
+centred on the plane's point nearest the base, a point cloud as its voxel centres (points a sphere wide). Each
+is placed from its ``center`` and ``rotation``; a frame whose obstacles differ from the last only in their
+poses moves the nodes, any other change rebuilds the nodes that changed (:func:`draw_key`).
 
 **The robot** is the URDF's visual geometry, loaded by ``yourdfpy`` as :class:`viser.extras.ViserUrdf` loads it,
 with each link placed directly from Pinocchio's forward kinematics of the controller's own model (one pose a
@@ -45,7 +45,7 @@ import pinocchio as pin
 
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import RobotModel
-from ippo_ctrl.scene.shapes import Box, Capsule, ConvexMesh, Cylinder, HalfSpace, Obstacle, Sphere
+from ippo_ctrl.scene.shapes import Box, Capsule, ConvexMesh, Cylinder, HalfSpace, Obstacle, PointCloud, Sphere
 
 LOG = logging.getLogger("ippo_ctrl.view.live_scene")
 #: The scene process's niceness (added to the parent's): the control loop's process comes first.
@@ -97,11 +97,12 @@ def obstacle_pose(obstacle: Obstacle) -> tuple[np.ndarray, np.ndarray]:
 
 def draw_key(obstacle: Obstacle) -> tuple:
     """What an obstacle's drawn node depends on besides its pose: its ``geometry_key``, except for a convex
-    mesh (its hull's corners and triangles: its ``geometry_key`` names its vertex array, which each frame's
-    copy from the view's process holds anew) and a half-space (always the same square, placed by
-    :func:`obstacle_pose`)."""
+    mesh or a point cloud (its hull, or its voxels: its ``geometry_key`` names an array, which each frame's
+    copy from the view's process holds anew) and a half-space (always the same square, :func:`obstacle_pose`)."""
     if isinstance(obstacle, ConvexMesh):
         return ("mesh", obstacle.vertices.tobytes(), obstacle.faces.tobytes())
+    if isinstance(obstacle, PointCloud):
+        return ("cloud", obstacle.voxels.tobytes(), obstacle.sphere_radius)
     if isinstance(obstacle, HalfSpace):
         return ("halfspace",)
     return obstacle.geometry_key
@@ -136,6 +137,9 @@ def add_obstacle_node(scene: Any, name: str, obstacle: Obstacle, **pose: Any) ->
         return scene.add_box(
             name, color=OBSTACLE_COLOR, dimensions=tuple(obstacle.size.tolist()), opacity=OBSTACLE_OPACITY, **pose
         )
+    if isinstance(obstacle, PointCloud):  # the voxel centres in the cloud's frame, each point a sphere wide
+        size, points = 2 * obstacle.sphere_radius, obstacle.voxels.astype(np.float32)
+        return scene.add_point_cloud(name, points, OBSTACLE_COLOR, point_size=size, precision="float32", **pose)
     vertices, faces = obstacle_mesh(obstacle)
     if isinstance(obstacle, HalfSpace):
         return scene.add_mesh_simple(

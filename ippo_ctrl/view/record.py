@@ -50,6 +50,7 @@ JOINT_STATE = "sensor_msgs/msg/JointState"
 _NUMBER = {"type": ["number", "null"]}
 _VECTOR = {"type": "array", "items": _NUMBER}
 _POINT = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
+_POINTS = {"type": "array", "items": _POINT}
 _LENGTH = {"type": "number", "minimum": 0}
 _POSITIVE = {"type": "number", "exclusiveMinimum": 0}
 _POSE = {
@@ -120,6 +121,13 @@ OBSTACLE_SCHEMA: dict[str, Any] = {
             {"normal": _POINT, "offset": {"type": "number"}},
             ("normal", "offset"),
             ("velocity",),
+        ),
+        _shape_schema(
+            "cloud",
+            "voxel spheres (centres in its own frame [m], radius = resolution_m * sqrt(3) / 2 + inflation_m)",
+            {"voxels": _POINTS, "radius": _POSITIVE, "resolution_m": _POSITIVE, "inflation_m": _LENGTH},
+            ("voxels", "resolution_m"),
+            _POSED,
         ),
     ],
 }
