@@ -33,7 +33,17 @@ from ippo_ctrl.control import Controller, ControllerConfig
 from ippo_ctrl.exceptions import InvalidInputError
 from ippo_ctrl.scene.motion import ObstacleMotion, approaching_obstacle
 from ippo_ctrl.scene.sampling import Scene
-from ippo_ctrl.scene.shapes import Box, Capsule, ConvexMesh, Cylinder, HalfSpace, Obstacle, Sphere, shape_to_dict
+from ippo_ctrl.scene.shapes import (
+    Box,
+    Capsule,
+    ConvexMesh,
+    Cylinder,
+    HalfSpace,
+    Obstacle,
+    PointCloud,
+    Sphere,
+    shape_to_dict,
+)
 from ippo_ctrl.sim.closed_loop import ClosedLoop, ClosedLoopConfig, EpisodeResult, scene_for_seed
 
 POLICY = "ur5e_reach_obstacles"
@@ -107,7 +117,8 @@ def hull_2d(points: np.ndarray) -> np.ndarray:
 def projected_outline(obstacle: Obstacle, i: int, j: int) -> np.ndarray:
     """The outline of a bounded obstacle seen along the third base axis: the convex hull (k, 2) [m] of its
     projection on base coordinates ``i`` and ``j`` (a box's or a mesh's corners, a cylinder's rims, a
-    capsule's or a sphere's discs, sampled at :data:`OUTLINE_POINTS` per circle)."""
+    capsule's, a sphere's or a point cloud's voxel spheres' discs, sampled at :data:`OUTLINE_POINTS` per
+    circle)."""
     if isinstance(obstacle, HalfSpace):
         raise InvalidInputError("a half-space has no outline (it is unbounded)")
     angles = np.linspace(0.0, 2 * np.pi, OUTLINE_POINTS, endpoint=False)
@@ -119,6 +130,9 @@ def projected_outline(obstacle: Obstacle, i: int, j: int) -> np.ndarray:
         ends = center + np.outer([-half, half], rotation[:, 2])
         points = np.concatenate([end[[i, j]] + obstacle.radius * circle for end in ends])
         return hull_2d(points)
+    if isinstance(obstacle, PointCloud):
+        flat = obstacle.sphere_centers[:, [i, j]]
+        return hull_2d((flat[:, None, :] + obstacle.sphere_radius * circle[None]).reshape(-1, 2))
     if isinstance(obstacle, Box):
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
         local = signs * (obstacle.size / 2)
@@ -149,6 +163,10 @@ def _draw_obstacle(ax: Any, obstacle: Obstacle, i: int, j: int, depth: float, **
         return
     if isinstance(obstacle, Sphere):
         ax.add_patch(patches.Circle(tuple(obstacle.center[[i, j]]), obstacle.radius, **style))
+        return
+    if isinstance(obstacle, PointCloud):  # its voxel centres (its outline would fill a shelf's hollows)
+        flat = obstacle.sphere_centers[:, [i, j]]
+        ax.scatter(flat[:, 0], flat[:, 1], s=2, color=style.get("fc"), alpha=style.get("alpha"), linewidths=0)
         return
     ax.add_patch(patches.Polygon(projected_outline(obstacle, i, j), closed=True, **style))
 

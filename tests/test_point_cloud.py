@@ -429,3 +429,72 @@ def test_the_live_scene_draws_a_cloud_as_its_voxel_centres_and_rebuilds_it_only_
         assert scene.obstacle_nodes[0].shape is not node.shape and scene.errors == 0
     finally:
         scene.close()
+
+
+# -- the simulators and the demo's figure -----------------------------------------------------------------------------
+
+
+def test_pybullet_takes_a_cloud_as_its_voxel_cubes_between_the_points_and_the_spheres() -> None:
+    """PyBullet's distance to a cloud's body (its voxel cubes) lies between the oracle's to the voxel spheres and to
+    the points (give or take PyBullet's 1 mm margin); a moved cloud moves the body, a new one gets a new body; an
+    overlap is a contact."""
+    pytest.importorskip("pybullet")
+    from ippo_ctrl.sim import PyBulletSim
+
+    rng = np.random.default_rng(14)
+    robot = RobotModel.from_name("ur5e")
+    oracle = ClearanceOracle("ur5e")
+    q = REACH_START
+    a, b = oracle.segments(q)
+    near = robot.tcp_position(q) + np.array([0.0, 0.0, -0.15])
+    points = box_surface(3000, near, np.array([0.2, 0.2, 0.06]), rng)
+    cloud = PointCloud(points, 0.02, 0.004)
+    to_spheres = float(Nearest(a, b, oracle.radius, oracle_voxels(points, 0.02), cloud.sphere_radius).distance.min())
+    to_points = float(to_points_min(points, a, b, oracle.radius))
+    assert to_spheres > 0.01
+    with PyBulletSim(robot) as sim:
+        sim.reset_joints(q)
+        sim.set_obstacles([cloud])
+        (got,) = sim.clearances(max_distance_m=0.1).obstacles
+        assert to_spheres - 1.5e-3 <= got <= to_points + 1e-3
+        body = sim.obstacle_bodies[0]
+        sim.set_obstacles([cloud.moved_to(cloud.center + np.array([0.0, 0.0, -0.05]))])
+        assert sim.obstacle_bodies[0] == body
+        (lower,) = sim.clearances(max_distance_m=0.2).obstacles
+        assert lower == pytest.approx(got + 0.05, abs=0.02)  # the nearest capsule hangs above it
+        other = PointCloud(points, 0.02, 0.004)
+        sim.set_obstacles([other])
+        assert sim._obstacle_bodies[0].key == other.geometry_key  # a body of its own (PyBullet reuses ids)
+        sim.set_obstacles([PointCloud(np.concatenate([a, b]), 0.02)])  # on the arm's own segments
+        sim.step(1)
+        assert sim.detect_contacts().obstacles == (0,)
+
+
+def to_points_min(points: np.ndarray, a: np.ndarray, b: np.ndarray, radius: np.ndarray) -> float:
+    """The capsules' smallest surface distance [m] to the raw points."""
+    return float(to_points(points, a, b, radius).min())
+
+
+def test_mujoco_refuses_a_cloud_clearly() -> None:
+    pytest.importorskip("mujoco")
+    from ippo_ctrl.sim.mujoco_sim import MuJoCoSim
+
+    sim = MuJoCoSim(RobotModel.from_name("ur5e"))
+    with pytest.raises(InvalidInputError, match="point clouds are not supported here yet"):
+        sim.set_obstacles([PointCloud(np.zeros((3, 3)))])
+
+
+def test_the_demo_outlines_a_cloud_around_its_spheres() -> None:
+    from ippo_ctrl.demo import OUTLINE_POINTS, projected_outline
+
+    rng = np.random.default_rng(15)
+    cloud = PointCloud(rng.normal([0.3, 0.2, 0.4], 0.05, (400, 3)), 0.02, 0.01)
+    outline = projected_outline(cloud, 0, 1)
+    # Every voxel sphere's disc inside the hull (of OUTLINE_POINTS samples on each disc's rim): each centre at
+    # least the disc's inner radius inside every edge.
+    edges = np.roll(outline, -1, axis=0) - outline
+    normals = np.stack([edges[:, 1], -edges[:, 0]], axis=1)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    normals *= np.sign(np.einsum("ij,ij->i", normals, outline - outline.mean(axis=0)))[:, None]  # outward
+    beyond = np.einsum("ij,kj->ki", normals, cloud.sphere_centers[:, :2]) - np.einsum("ij,ij->i", normals, outline)
+    assert np.all(beyond <= -cloud.sphere_radius * np.cos(np.pi / OUTLINE_POINTS) + 1e-9)

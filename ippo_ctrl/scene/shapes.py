@@ -694,11 +694,27 @@ class PointCloud:
         """Each block's radius [m] about its centre, holding its voxel spheres, shape (b,)."""
         return self._voxels.block_radii
 
+    def cube_mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """The voxels as cubes, in the cloud's own frame: vertices [m] (8 m, 3) and outward triangles (12 m, 3),
+        each cube of half-edge ``resolution_m / 2 + inflation_m / sqrt(3)``, so it holds its voxel's points and
+        lies inside its sphere (its corners on it): a body between the points and the spheres (a simulator's)."""
+        half = self.resolution_m / 2 + self.inflation_m / math.sqrt(3.0)
+        vertices = (self._voxels.offsets[:, None, :] + half * _CUBE_CORNERS[None]).reshape(-1, 3)
+        return vertices, (_CUBE_TRIANGLES[None] + 8 * np.arange(self.voxel_count)[:, None, None]).reshape(-1, 3)
+
     def __repr__(self) -> str:
         return (
             f"PointCloud(center=({_center_text(self._center)}), voxels={self.voxel_count}, "
             f"resolution_m={self.resolution_m:.3f}, inflation_m={self.inflation_m:.3f})"
         )
+
+
+#: A cube's corners by the bits (x, y, z) of their index, and its 12 triangles, outward by the right-hand rule:
+#: two for each face, x = -1, x = +1, y = -1, y = +1, z = -1, z = +1.
+_CUBE_CORNERS = np.array([[x, y, z] for x in (-1.0, 1.0) for y in (-1.0, 1.0) for z in (-1.0, 1.0)])
+_CUBE_TRIANGLES = np.array(
+    [0, 1, 3, 0, 3, 2, 4, 6, 7, 4, 7, 5, 0, 4, 5, 0, 5, 1, 2, 3, 7, 2, 7, 6, 0, 2, 6, 0, 6, 4, 1, 5, 7, 1, 7, 3]
+).reshape(12, 3)
 
 
 def _non_negative(value: object, name: str) -> float:

@@ -54,10 +54,11 @@ import numpy as np
 import pinocchio as pin
 
 from ippo_ctrl.control import RobotState
-from ippo_ctrl.exceptions import ConfigurationError
+from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError
 from ippo_ctrl.hardware.mock import ServoResponse
 from ippo_ctrl.robot.geometry import CollisionLayout
 from ippo_ctrl.robot.model import RobotModel
+from ippo_ctrl.scene import PointCloud
 from ippo_ctrl.scene.shapes import Box, Capsule, ConvexMesh, Cylinder, HalfSpace, Obstacle, Sphere, check_obstacles
 from ippo_ctrl.sim.pybullet_sim import Clearances, Contacts, SimError, body_key
 from ippo_ctrl.sim.pybullet_sim import obstacle_pose as pybullet_pose
@@ -189,8 +190,12 @@ def add_obstacle_geom(spec: mujoco.MjSpec, body: mujoco.MjsBody, obstacle: Obsta
     MuJoCo's sizes: a sphere's radius, a box's half sizes, a capsule's radius and half the length of its
     segment, a cylinder's radius and half its length. A convex mesh is a mesh asset ``name`` of its hull
     (vertices and outward faces; MuJoCo collides with the hull of a mesh); a half-space a plane whose normal
-    is the body's z axis (MuJoCo's planes collide as the solid below them).
+    is the body's z axis (MuJoCo's planes collide as the solid below them). A point cloud is refused for now:
+    MuJoCo collides with a mesh's convex hull, and a geom a voxel would need its own contact and clearance
+    bookkeeping (:class:`~ippo_ctrl.sim.PyBulletSim` takes one, as a concave mesh of its voxel cubes).
     """
+    if isinstance(obstacle, PointCloud):
+        raise InvalidInputError("MuJoCoSim: point clouds are not supported here yet (PyBulletSim takes them)")
     geom = body.add_geom()
     geom.name = name
     if isinstance(obstacle, Sphere):

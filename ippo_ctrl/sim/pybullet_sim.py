@@ -9,8 +9,8 @@ World layout (PyBullet's world frame is the robot's base frame, z up, [m]):
 * a ground plane under the table (scenery: nothing reaches it);
 * a target marker (a small visual-only sphere) and static obstacles, one body each
   (:meth:`PyBulletSim.set_obstacles`): spheres, boxes, capsules and cylinders as PyBullet's primitives of the
-  same size, convex meshes as PyBullet's hull of their vertices and half-spaces as static planes
-  (:func:`obstacle_geometry`).
+  same size, convex meshes as PyBullet's hull of their vertices, half-spaces as static planes, point clouds as
+  a triangle mesh of their voxel cubes (:func:`obstacle_geometry`).
 
 The URDF writes every collision capsule as a cylinder plus a sphere at each end, whose union is exactly the
 capsule Coal uses, so PyBullet's contacts and Coal's distances describe the same geometry. Contacts are
@@ -44,6 +44,7 @@ import pybullet as p
 from ippo_ctrl import _validate
 from ippo_ctrl.exceptions import ConfigurationError, InvalidInputError, IppoCtrlError
 from ippo_ctrl.robot.model import RobotModel
+from ippo_ctrl.scene import PointCloud
 from ippo_ctrl.scene.shapes import Box, Capsule, ConvexMesh, Cylinder, HalfSpace, Obstacle, Sphere, check_obstacles
 
 #: Colours (RGBA) of the scenery.
@@ -177,7 +178,7 @@ def obstacle_geometry(obstacle: Obstacle) -> tuple[dict[str, Any], dict[str, Any
     (Bullet's static plane, the solid below it) whose normal is the body's z axis, shown as a slab of
     :data:`HALFSPACE_VISUAL_HALF_SIZE`. Spheres, capsules and planes are exact; PyBullet's 1 mm collision
     margin rounds a box's and a cylinder's edges (distances near them up to 0.7 mm more than the exact ones)
-    and grows a mesh's hull (distances 1 mm less).
+    and grows a mesh's hull (distances 1 mm less). A point cloud is a static concave mesh of its voxel cubes.
     """
     if isinstance(obstacle, Sphere):
         args: dict[str, Any] = {"shapeType": p.GEOM_SPHERE, "radius": obstacle.radius}
@@ -198,6 +199,10 @@ def obstacle_geometry(obstacle: Obstacle) -> tuple[dict[str, Any], dict[str, Any
         vertices = obstacle.vertices.tolist()
         collision = {"shapeType": p.GEOM_MESH, "vertices": vertices}
         return collision, {"shapeType": p.GEOM_MESH, "vertices": vertices, "indices": obstacle.faces.ravel().tolist()}
+    if isinstance(obstacle, PointCloud):  # its cubes (PointCloud.cube_mesh): a compound holds 16 spheres at most
+        vertices, faces = obstacle.cube_mesh()
+        mesh = {"shapeType": p.GEOM_MESH, "vertices": vertices.tolist(), "indices": faces.ravel().tolist()}
+        return {**mesh, "flags": p.GEOM_FORCE_CONCAVE_TRIMESH}, mesh
     if isinstance(obstacle, HalfSpace):
         half = HALFSPACE_VISUAL_HALF_SIZE
         t = HALFSPACE_VISUAL_THICKNESS
