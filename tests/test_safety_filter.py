@@ -337,3 +337,33 @@ def test_a_solver_that_is_not_installed_is_refused_at_construction(monkeypatch: 
     with pytest.raises(ConfigurationError, match=r"'osqp' is not installed.*ippo-ctrl\[solvers\]"):
         SafetyConfig(solver="osqp")
     assert SafetyConfig(solver="daqp").solver == "daqp"  # the default never needs qpsolvers' backends
+
+
+def test_a_steered_brake_keeps_to_cycles_of_constant_jerk_within_the_limits() -> None:
+    """``constant_jerk_velocities`` bounds the steered brake's next velocity: inside the range a constant-jerk
+    cycle (``advance_jerk``, Ruckig's own kind) keeps the jerk and acceleration limits and the tests' Ruckig
+    relation; just outside it one of them breaks."""
+    from ippo_ctrl.robot.model import RobotModel
+    from ippo_ctrl.safety import MotionState
+    from ippo_ctrl.safety._kernels import advance_jerk
+    from ippo_ctrl.safety.evasion import constant_jerk_velocities
+    from tests.motion_oracle import Sample, residuals
+
+    limits, dt = RobotModel.from_name("ur5e").limits, 0.002
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        state = MotionState(
+            rng.uniform(-1, 1, 6), rng.uniform(-1, 1, 6) * limits.velocity, rng.uniform(-1, 1, 6) * limits.acceleration
+        )
+        low, high = constant_jerk_velocities(state, limits, dt)
+        assert np.all(low <= high)
+        for x in (low, high, low + rng.uniform(0, 1, 6) * (high - low)):
+            q1, qdd1 = advance_jerk(state.q, state.qd, state.qdd, x, dt)
+            assert np.all(np.abs(qdd1 - state.qdd) <= limits.jerk * dt * (1 + 1e-9))
+            assert np.all(np.abs(qdd1) <= limits.acceleration * (1 + 1e-9))
+            found = residuals(Sample(*state), Sample(q1, x, qdd1), dt, limits.jerk)
+            assert max(found["ruckig"]) <= 0.0
+        for beyond in (low - 1e-6, high + 1e-6):
+            _, qdd1 = advance_jerk(state.q, state.qd, state.qdd, beyond, dt)
+            over = (np.abs(qdd1 - state.qdd) > limits.jerk * dt) | (np.abs(qdd1) > limits.acceleration)
+            assert np.all(over)

@@ -62,7 +62,7 @@ from ippo_ctrl.policy.spec import REMEDY, ObservationSpec, check_match
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import JointLimits, RobotModel
 from ippo_ctrl.safety import MotionState, SafetyFilter
-from ippo_ctrl.safety._kernels import advance, within_limits
+from ippo_ctrl.safety._kernels import advance, advance_jerk, within_limits
 from ippo_ctrl.scene.shapes import Obstacle, Sphere, check_obstacles
 from ippo_ctrl.scene.tracking import VelocityTracker
 
@@ -538,8 +538,9 @@ class Controller:
                 # Brake like the smoother, but steer clear of obstacles as far as the limits allow.
                 result = self.safety_filter.brake(cmd, out.qd)
                 if result.status == "limited" and result.x is not None:
-                    x = result.x
-                    out = MotionState(*_next(cmd, x, self.dt_s))
+                    x = result.x  # a constant-jerk cycle (SafetyFilter.brake): Ruckig brakes on from its end
+                    q1, qdd1 = advance_jerk(cmd.q, cmd.qd, cmd.qdd, x, self.dt_s)
+                    out = MotionState(q1, x, qdd1)
                     active = result.active
         failure, clearance = self._guard(out, cmd, check_clearance=False)
         if failure:

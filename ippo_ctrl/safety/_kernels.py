@@ -39,3 +39,14 @@ def within_limits(
 def advance(q: np.ndarray, qd: np.ndarray, x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """The command of one cycle at the velocity ``x``: ``q + x dt`` and the acceleration ``(x - qd) / dt``."""
     return q + x * dt, (x - qd) / dt
+
+
+@kernel
+def advance_jerk(
+    q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, x: np.ndarray, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The command of one cycle of constant jerk from ``(q, qd, qdd)`` to the velocity ``x`` (Ruckig's own kind
+    of cycle): the position ``q + qd dt + qdd dt^2 / 2 + (qdd1 - qdd) dt^2 / 6`` and the end acceleration
+    ``qdd1 = 2 (x - qd) / dt - qdd``."""
+    qdd1 = 2.0 * (x - qd) / dt - qdd
+    return q + qd * dt + qdd * (dt * dt / 2.0) + (qdd1 - qdd) * (dt * dt / 6.0), qdd1

@@ -2,13 +2,16 @@
 (:meth:`~ippo_ctrl.safety.filter.SafetyFilter.filter`): each pair's approach and its distance a cycle ahead
 (a softened row may be missed only while every pair stays outside its clearance), and whether the arm could
 still come to rest before an approaching obstacle reaches the clearance (an evasion that misses an obstacle's
-protective separation may go on only while it could)."""
+protective separation may go on only while it could); and the room a steered brake keeps for a cycle of
+constant jerk."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from ippo_ctrl.robot.collision import NearSet
+from ippo_ctrl.robot.model import JointLimits
+from ippo_ctrl.safety.constraint import MotionState
 from ippo_ctrl.safety.constraints.pairs import unit_normal
 
 
@@ -96,3 +99,13 @@ def stops_in_time(
         return True
     covered = np.maximum(-shift[start:stop], approach_floor_m_s) * stop_s + (g[start:stop] @ x) * stop_s / 2
     return bool(np.all(near.distance[start:stop] - covered >= clearance_m))
+
+
+def constant_jerk_velocities(state: MotionState, limits: JointLimits, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per joint, the range [rad/s] of next velocities a cycle of constant jerk reaches from ``state`` within the
+    jerk limit and with an end acceleration within the acceleration limit: the mean acceleration within half a
+    cycle's jerk of ``state.qdd``, the end acceleration ``2 (x - qd) / dt - qdd`` within ``+-a_max``."""
+    half = limits.jerk * dt_s / 2
+    low = np.maximum(state.qdd - half, (state.qdd - limits.acceleration) / 2)
+    high = np.minimum(state.qdd + half, (state.qdd + limits.acceleration) / 2)
+    return state.qd + low * dt_s, state.qd + high * dt_s

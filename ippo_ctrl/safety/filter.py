@@ -43,6 +43,7 @@ from ippo_ctrl.safety.constraints.pairs import rows as pair_rows
 from ippo_ctrl.safety.evasion import (
     approach_shift,
     brake_travel,
+    constant_jerk_velocities,
     next_distances,
     stopping_time_s,
     stops_in_time,
@@ -536,6 +537,11 @@ class SafetyFilter:
             return FilterResult("ok", x_brake, st.nearest, (), 0.0, intrusion=st.intrusion)
         # Each joint between rest and its brake velocity: steering never slows the stop, nor turns a joint back.
         lb, ub = np.maximum(st.lb, np.minimum(x_brake, 0.0)), np.minimum(st.ub, np.maximum(x_brake, 0.0))
+        # ... and a cycle of constant jerk from the state's acceleration, as Ruckig's own cycles are, within the
+        # jerk and acceleration limits (:func:`constant_jerk_velocities`): the caller hands its end acceleration
+        # back to Ruckig, which then brakes on at the full jerk limit from where the steering left it.
+        low, high = constant_jerk_velocities(state, self.limits, self.config.dt_s)
+        lb, ub = np.maximum(lb, np.minimum(low, x_brake)), np.minimum(ub, np.maximum(high, x_brake))
         if np.any(lb > ub):
             return FilterResult("infeasible", None, st.nearest, (), 0.0, "no room beside the brake", st.intrusion)
         qp = self.qp(st, x_brake)
