@@ -461,10 +461,9 @@ class SafetyFilter:
                 why = "no motion keeps every pair outside its clearance"
                 continue
             if label == "evading":
-                # A brake the filter steers clear of the table or the arm itself feeds each cycle's mean
-                # acceleration back to Ruckig, which then takes the acceleration down at half the jerk: where a
-                # table or self pair lies within STEER_RANGE_M of its clearance, the stop is judged at half the
-                # jerk limit.
+                # A brake the filter steers clear of the table or the arm itself changes its deceleration from
+                # cycle to cycle (within the room of a constant-jerk cycle: see brake): where a table or self
+                # pair lies within STEER_RANGE_M of its clearance, the stop is judged at half the jerk limit.
                 start, stop = near.bounds.get(obstacle.LABEL, (0, 0))
                 steerable = near.distance < self._pair_clearance[near.index] + STEER_RANGE_M
                 steerable[start:stop] = False
