@@ -498,3 +498,30 @@ def test_the_demo_outlines_a_cloud_around_its_spheres() -> None:
     normals *= np.sign(np.einsum("ij,ij->i", normals, outline - outline.mean(axis=0)))[:, None]  # outward
     beyond = np.einsum("ij,kj->ki", normals, cloud.sphere_centers[:, :2]) - np.einsum("ij,ij->i", normals, outline)
     assert np.all(beyond <= -cloud.sphere_radius * np.cos(np.pi / OUTLINE_POINTS) + 1e-9)
+
+
+def test_warm_up_compiles_every_kernel_variant_the_queries_use() -> None:
+    """After ``warm_up`` no query with a cloud (built from points, moved, turned or read back from voxels) compiles a
+    kernel again: a real-time loop then never waits for numba."""
+    from ippo_ctrl.robot import cloud as kernels
+
+    kernels.warm_up()
+    dispatchers = (kernels.cloud_distances, kernels.placed_segments, kernels.capsule_segments)
+    before = [len(d.signatures) for d in dispatchers]
+    rng = np.random.default_rng(16)
+    robot = RobotModel.from_name("ur5e")
+    cloud = PointCloud(rng.normal([0.4, 0.0, 0.4], 0.1, (500, 3)))
+    turned = cloud.moved_to(cloud.center + 0.1, np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]))
+    model = CollisionModel(robot, [cloud, Sphere([0.0, 0.5, 0.5], 0.05)])
+    for shape in (cloud, turned, shape_from_dict(shape_to_dict(turned))):
+        model.set_obstacles([shape, Sphere([0.0, 0.5, 0.5], 0.05)])
+        q = rng.uniform(-np.pi, np.pi, robot.nq)
+        model.min_distance(q)
+        model.near_set(q, 0.25, jacobians=True, pair_reach_m=np.full(len(model.pairs), 0.01))
+        model.all_distances(q)
+        model.obstacle_distances(q)
+        model.surface_distances(np.array([0.4, 0.0, 0.4]))
+        model._segments.compiled = False
+        model.min_distance(tuple(q.tolist()))
+        model._segments.compiled = True
+    assert [len(d.signatures) for d in dispatchers] == before

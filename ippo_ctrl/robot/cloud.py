@@ -29,10 +29,13 @@ the whole cloud query), else from Pinocchio's ``data.oMi`` after its forward kin
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pinocchio as pin
 from numba import njit
+
+from ippo_ctrl.scene.shapes import PointCloud
 
 #: The joints :func:`joint_poses` knows, by Pinocchio's ``shortname()``: (kind, axis); kind 1 turns about the
 #: axis, 2 slides along it (the unaligned joints carry their own axis).
@@ -309,13 +312,13 @@ class CapsuleSegments:
             self._kind[j] = kind
             self._axis[j] = axis if axis is not None else np.asarray(joint.extract().axis, dtype=float)
             self._idx_q[j] = joint.idx_q
-        self._q: np.ndarray | None = None
+        self._q = np.zeros(model.nq)  # the kernels' own copy: one array type, however the caller's q comes
         self._placed = False
 
     def at(self, q: np.ndarray) -> None:
         """The configuration [rad] of the next :meth:`place` (the robot's ``data`` holds its forward kinematics
         by then); nothing is computed yet."""
-        self._q = q
+        self._q[:] = q
         self._placed = False
 
     def place(self, data: pin.Data) -> None:
@@ -323,7 +326,7 @@ class CapsuleSegments:
         Pinocchio data after forward kinematics at it, read only where :attr:`compiled` is false)."""
         if self._placed:
             return
-        if self.compiled and self._q is not None:
+        if self.compiled:
             placed_segments(
                 self._q,
                 self._kind,
@@ -419,3 +422,25 @@ class CloudResult:
     def normal(self) -> np.ndarray:
         """The unit normal from the capsule toward the cloud, (3,)."""
         return self._of.normal[self._c].copy()
+
+
+def warm_up() -> float:
+    """Compile (or load from numba's disk cache) every kernel of this module, on a throwaway one-joint model and a
+    two-point cloud, with the array types the collision model passes; returns the time it took [s]. The first
+    cloud query of a process costs this otherwise (about a second from the cache on a busy machine, several on a
+    fresh install): call it before a real-time loop that will be handed point clouds."""
+    start = time.perf_counter()
+    model = pin.Model()
+    model.addJoint(0, pin.JointModelRZ(), pin.SE3.Identity(), "turn")
+    segments = CapsuleSegments(model, np.ones(1), np.zeros((1, 3)), np.array([[0.0, 0.0, 0.1]]), np.full(1, 0.05))
+    data = model.createData()
+    pin.forwardKinematics(model, data, np.zeros(1))
+    for compiled in (True, False):
+        segments.compiled = compiled
+        segments.at(np.zeros(1))
+        segments.place(data)
+    cloud = PointCloud(np.array([[0.3, 0.0, 0.0], [0.5, 0.1, 0.0]]))
+    every = np.zeros(1, dtype=np.int64)
+    for cutoff, nearest_only in ((math.inf, False), (0.1, True)):
+        CloudResults(1).evaluate(segments.a, segments.b, segments.radius, every, cloud, cutoff, nearest_only)
+    return time.perf_counter() - start

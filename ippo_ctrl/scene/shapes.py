@@ -482,7 +482,8 @@ class PointCloud:
     :attr:`cell_radii`, :attr:`block_centers`, :attr:`block_radii`), so that a block far from the arm costs
     one bound, and a cell far from it one more. Build a cloud off the control loop's thread (tens of ms for
     100,000 points); handing it to ``set_obstacles`` then only swaps its arrays in when the scene's other
-    obstacles are unchanged.
+    obstacles are unchanged. The distance kernels compile on a process's first cloud query: call
+    :func:`ippo_ctrl.robot.cloud.warm_up` before a real-time loop that will be handed clouds.
 
     Args:
         points: The points [m], shape (n, 3), n >= 1, finite, in the base frame.
