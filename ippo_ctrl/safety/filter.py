@@ -540,7 +540,7 @@ class SafetyFilter:
         # jerk and acceleration limits (:func:`constant_jerk_velocities`): the caller hands its end acceleration
         # back to Ruckig, which then brakes on at the full jerk limit from where the steering left it.
         low, high = constant_jerk_velocities(state, self.limits, self.config.dt_s)
-        lb, ub = np.maximum(lb, np.minimum(low, x_brake)), np.minimum(ub, np.maximum(high, x_brake))
+        lb, ub = np.maximum(lb, low), np.minimum(ub, high)
         if np.any(lb > ub):
             return FilterResult("infeasible", None, st.nearest, (), 0.0, "no room beside the brake", st.intrusion)
         qp = self.qp(st, x_brake)
