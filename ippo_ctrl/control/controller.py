@@ -63,7 +63,7 @@ from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import JointLimits, RobotModel
 from ippo_ctrl.safety import MotionState, SafetyFilter
 from ippo_ctrl.safety._kernels import advance, advance_jerk, within_limits
-from ippo_ctrl.scene.shapes import Obstacle, Sphere, check_obstacles
+from ippo_ctrl.scene.shapes import Obstacle, PointCloud, Sphere, check_obstacles
 from ippo_ctrl.scene.tracking import VelocityTracker
 
 #: Relative slack of the final guard's limit checks (floating-point rounding only).
@@ -266,8 +266,7 @@ class Controller:
         """
         obstacles = check_obstacles(obstacles)
         if t is not None:
-            centers = np.array([o.center for o in obstacles]).reshape(-1, 3)
-            estimate = self._obstacle_tracker.update(centers, float(t))
+            estimate = self._obstacle_tracker.update(np.array([o.center for o in obstacles]).reshape(-1, 3), float(t))
             obstacles = tuple(
                 o if np.any(o.velocity) else o.with_velocity(v) for o, v in zip(obstacles, estimate, strict=True)
             )
@@ -281,14 +280,15 @@ class Controller:
 
         The first use of the safety filter's compiled kernels takes seconds on a fresh install (about 0.3 s
         once cached), far over a 2 ms cycle. This runs the filter, its fallback, the brake and the final
-        guard's checks on a throwaway obstacle next to the start pose; the controller's own state, target
-        and obstacles are untouched. Returns the time it took [s].
+        guard's checks on a throwaway sphere and point cloud next to the start pose; the controller's own
+        state, target and obstacles are untouched. Returns the time it took [s].
         """
         start = time.perf_counter()
         robot = self.robot
         q = np.clip(robot.home, self.limits.lower, self.limits.upper)
         tcp = robot.tcp_position(q)
-        scratch = CollisionModel(robot, [Sphere(tcp + np.array([0.0, 0.0, 0.06]), 0.02, np.array([0.0, 0.0, -0.3]))])
+        up, side = np.add(tcp, [0.0, 0.0, 0.06]), np.add(tcp, [[0.0, 0.5, 0.0]])
+        scratch = CollisionModel(robot, [Sphere(up, 0.02, [0.0, 0.0, -0.3]), PointCloud(side)])
         safety = SafetyFilter(robot, scratch, self.limits, self.config.safety)
         moving = MotionState(q, np.full(robot.nq, 0.05), np.full(robot.nq, 0.5))
         safety.filter(moving, np.full(robot.nq, 3.0))  # binds: QP, and the soft-lead fallback if infeasible
