@@ -12,7 +12,7 @@ from ippo_ctrl._resources import data_dir
 from ippo_ctrl.policy.policy import Policy
 from ippo_ctrl.training.rl.evaluate import EvalConfig, evaluate
 
-SHIPPED = {"ur5e_reach": 16, "ur5e_reach_obstacles": 37}
+SHIPPED = {"ur5e_reach": 16, "ur5e_reach_obstacles": 37, "ur10e_reach_obstacles": 37}
 
 
 @pytest.mark.parametrize(("name", "size"), SHIPPED.items())
