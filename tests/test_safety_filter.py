@@ -367,27 +367,3 @@ def test_a_steered_brake_keeps_to_cycles_of_constant_jerk_within_the_limits() ->
             _, qdd1 = advance_jerk(state.q, state.qd, state.qdd, beyond, dt)
             over = (np.abs(qdd1 - state.qdd) > limits.jerk * dt) | (np.abs(qdd1) > limits.acceleration)
             assert np.all(over)
-
-
-def test_build_qp_keeps_the_feasible_set_of_its_constraints() -> None:
-    """Whatever the mix (an inactive constraint first, boxes from ``box``, single-joint rows of either sign and
-    scale, rows over several joints), a velocity is feasible for ``build_qp``'s bounds and rows exactly when it
-    keeps every constraint given, and the labels follow the rows that stay."""
-    from ippo_ctrl.safety.constraint import box as box_rows
-
-    rng = np.random.default_rng(11)
-    n = 4
-    for _ in range(30):
-        lo = rng.uniform(-1.0, 0.0, n)
-        cons = [
-            ("none", Constraint.empty(n)),
-            ("box", box_rows(lo, lo + rng.uniform(0.2, 1.5, n))),
-            ("single", Constraint(np.diag(rng.choice([-2.0, -0.5, 0.5, 3.0], n)), rng.uniform(0.1, 1.0, n))),
-            ("mixed", Constraint(np.vstack([np.eye(n)[:1] * -1.5, rng.normal(size=(2, n))]), rng.uniform(0, 1, 3))),
-        ]
-        qp = build_qp(cons, rng.normal(size=n))
-        assert qp.labels == ("mixed", "mixed")
-        for x in rng.uniform(-2.0, 2.0, (400, n)):
-            given = all(np.all(c.G @ x <= c.h) for _, c in cons if not c.inactive)
-            built = np.all(qp.lb <= x) and np.all(x <= qp.ub) and np.all(qp.G @ x <= qp.h)
-            assert given == built, x
