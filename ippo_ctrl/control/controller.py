@@ -59,11 +59,12 @@ from ippo_ctrl.policy.clearance import ClearanceLayer
 from ippo_ctrl.policy.features import Features
 from ippo_ctrl.policy.policy import Policy
 from ippo_ctrl.policy.spec import REMEDY, ObservationSpec, check_match
+from ippo_ctrl.robot.cloud import warm_up as warm_up_clouds
 from ippo_ctrl.robot.collision import CollisionModel
 from ippo_ctrl.robot.model import JointLimits, RobotModel
 from ippo_ctrl.safety import MotionState, SafetyFilter
 from ippo_ctrl.safety._kernels import advance, advance_jerk, within_limits
-from ippo_ctrl.scene.shapes import Obstacle, PointCloud, Sphere, check_obstacles
+from ippo_ctrl.scene.shapes import Obstacle, Sphere, check_obstacles
 from ippo_ctrl.scene.tracking import VelocityTracker
 
 #: Relative slack of the final guard's limit checks (floating-point rounding only).
@@ -280,15 +281,13 @@ class Controller:
 
         The first use of the safety filter's compiled kernels takes seconds on a fresh install (about 0.3 s
         once cached), far over a 2 ms cycle. This runs the filter, its fallback, the brake and the final
-        guard's checks on a throwaway sphere and point cloud next to the start pose; the controller's own
-        state, target and obstacles are untouched. Returns the time it took [s].
+        guard's checks on a throwaway obstacle next to the start pose, and the point clouds' (``cloud.warm_up``);
+        the controller's own state, target and obstacles are untouched. Returns the time it took [s].
         """
         start = time.perf_counter()
-        robot = self.robot
-        q = np.clip(robot.home, self.limits.lower, self.limits.upper)
+        robot, q = self.robot, np.clip(self.robot.home, self.limits.lower, self.limits.upper)
         tcp = robot.tcp_position(q)
-        up, side = np.add(tcp, [0.0, 0.0, 0.06]), np.add(tcp, [[0.0, 0.5, 0.0]])
-        scratch = CollisionModel(robot, [Sphere(up, 0.02, [0.0, 0.0, -0.3]), PointCloud(side)])
+        scratch = CollisionModel(robot, [Sphere(tcp + np.array([0.0, 0.0, 0.06]), 0.02, np.array([0.0, 0.0, -0.3]))])
         safety = SafetyFilter(robot, scratch, self.limits, self.config.safety)
         moving = MotionState(q, np.full(robot.nq, 0.05), np.full(robot.nq, 0.5))
         safety.filter(moving, np.full(robot.nq, 3.0))  # binds: QP, and the soft-lead fallback if infeasible
@@ -296,6 +295,7 @@ class Controller:
         safety.brake(moving, np.zeros(robot.nq))
         self._guard(moving, moving, check_clearance=True)
         self.collision.min_distance(q)
+        warm_up_clouds()
         return time.perf_counter() - start
 
     def reset(self) -> None:
