@@ -6,6 +6,7 @@ import json
 import os
 import platform
 import subprocess
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -51,3 +52,29 @@ def write_json(path: Path, data: dict[str, Any], indent: int = 1) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(data, indent=indent) + "\n")
     tmp.replace(path)
+
+
+def run_fresh(call: str, tree: Path, timeout_s: float, failed: dict[str, Any], tail: int = 1) -> dict[str, Any]:
+    """``call``, a Python expression of this folder's modules (``"bench_cloud.child(100, ...)"``) whose value is
+    JSON data, evaluated in a fresh interpreter that imports ``ippo_ctrl`` from ``tree`` (its own peak memory,
+    no compiled state carried over); its value, or ``failed`` with an ``"error"``: the timeout, or the last
+    ``tail`` lines of its standard error."""
+    here = Path(__file__).resolve().parent
+    module = call.split(".", 1)[0]
+    code = (
+        f"import sys, json; sys.path.insert(0, {str(tree)!r}); sys.path.insert(1, {str(here)!r}); "
+        f"import {module}; print(json.dumps({call}))"
+    )
+    try:
+        done = subprocess.run(
+            [sys.executable, "-c", code],
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+            cwd=str(tree),
+        )
+    except subprocess.TimeoutExpired:
+        return {**failed, "error": f"timed out after {timeout_s} s"}
+    if done.returncode != 0:
+        return {**failed, "error": (done.stderr or "").strip().splitlines()[-tail:] or [f"exit {done.returncode}"]}
+    return json.loads(done.stdout.strip().splitlines()[-1])

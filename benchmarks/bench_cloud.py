@@ -37,7 +37,6 @@ import argparse
 import json
 import resource
 import shlex
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -159,20 +158,10 @@ def child(n: int, cycles: int, builds: int, resolution_m: float, seed: int) -> d
 
 def run_child(n: int, args: argparse.Namespace) -> dict[str, Any]:
     """:func:`child` in a fresh interpreter."""
-    code = (
-        f"import sys, json; sys.path.insert(0, {str(REPO)!r}); sys.path.insert(1, {str(HERE)!r}); "
-        f"import bench_cloud as b; "
-        f"print(json.dumps(b.child({n}, {args.cycles}, {args.builds}, {args.resolution_m}, {args.seed})))"
-    )
-    try:
-        done = subprocess.run(
-            [sys.executable, "-c", code], capture_output=True, text=True, timeout=args.timeout_s, cwd=str(REPO)
-        )
-    except subprocess.TimeoutExpired:
-        return {"points": n, "error": f"timed out after {args.timeout_s} s"}
-    if done.returncode != 0:
-        return {"points": n, "error": (done.stderr or "").strip().splitlines()[-3:] or [f"exit {done.returncode}"]}
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    from _report import run_fresh  # benchmarks/, on sys.path from main
+
+    call = f"bench_cloud.child({n}, {args.cycles}, {args.builds}, {args.resolution_m}, {args.seed})"
+    return run_fresh(call, REPO, args.timeout_s, {"points": n}, tail=3)
 
 
 def main(argv: list[str] | None = None) -> int:

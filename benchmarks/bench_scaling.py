@@ -101,19 +101,9 @@ def child(n: int, cycles: int, seed: int) -> dict[str, Any]:
 
 def run_child(tree: Path, n: int, cycles: int, seed: int, timeout_s: float) -> dict[str, Any]:
     """:func:`child` in a fresh interpreter that imports ``ippo_ctrl`` from ``tree``."""
-    code = (
-        f"import sys, json; sys.path.insert(0, {str(tree)!r}); sys.path.insert(1, {str(HERE)!r}); "
-        f"import bench_scaling as b; print(json.dumps(b.child({n}, {cycles}, {seed})))"
-    )
-    try:
-        done = subprocess.run(
-            [sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout_s, cwd=str(tree)
-        )
-    except subprocess.TimeoutExpired:
-        return {"spheres": n, "error": f"timed out after {timeout_s} s"}
-    if done.returncode != 0:
-        return {"spheres": n, "error": (done.stderr or "").strip().splitlines()[-1:] or [f"exit {done.returncode}"]}
-    return json.loads(done.stdout.strip().splitlines()[-1])
+    from _report import run_fresh  # benchmarks/, on sys.path from main
+
+    return run_fresh(f"bench_scaling.child({n}, {cycles}, {seed})", tree, timeout_s, {"spheres": n})
 
 
 def main(argv: list[str] | None = None) -> int:
